@@ -1,0 +1,120 @@
+"""The one configuration object of a training / evaluation run, with per-dataset presets.
+
+Run the embedded default (procedural RGB-D scenes, ``small`` model; no download)::
+
+    python train.py
+
+or a paper protocol, e.g. Cornell 5-fold image-wise cross-validation::
+
+    python train.py --dataset cornell --manual-dir ~/datasets/cornell
+
+In code::
+
+    from hmt_jax.config import Config
+    from hmt_jax.train_lib import train_and_evaluate
+    cfg = Config.for_dataset("jacquard", manual_dir="...", preset="paper")
+    report = train_and_evaluate(cfg, "runs/jacquard")
+
+``Config.for_dataset`` applies the paper's optimiser settings for the dataset
+(``DATASET_DEFAULTS``), then any override; every field can be overridden.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+# The paper's protocols (Sec. IV-A): optimiser, batch, epochs, split.
+DATASET_DEFAULTS: dict[str, dict[str, Any]] = {
+    "cornell": dict(lr=2e-4, batch_size=8, epochs=100, folds=5, split="image"),
+    "jacquard": dict(lr=1e-3, batch_size=8, epochs=200, folds=1, val_fraction=0.1, split="image"),
+    "ocid_grasp": dict(lr=1e-3, batch_size=8, epochs=80, folds=5, split="image"),
+    # Ours: sized so that `python train.py` on a 2-core CPU finishes in about 15 minutes.
+    "synthetic_grasp": dict(lr=1e-3, batch_size=8, epochs=6, folds=1, val_fraction=0.1),
+}
+
+MODALITIES = ("rgbd", "rgb", "d")
+MODALITY_CHANNELS = {"rgbd": 4, "rgb": 3, "d": 1}
+SPLITS = ("image", "object")
+MODELS = ("hmt", "grconvnet", "ggcnn2")
+IOU_MODES = ("raster", "polygon")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    # Data.
+    dataset: str = "synthetic_grasp"
+    dataset_config: str | None = None  # TFDS builder config, e.g. jacquard "stereo".
+    data_dir: str | None = None  # where built TFDS datasets live (default: workdir/../tfds)
+    manual_dir: str | None = None  # the downloaded raw dataset (Cornell, Jacquard, OCID).
+    modality: str = "rgbd"
+    split: str = "image"
+    folds: int = 1  # >1: k-fold cross-validation.
+    fold: int | None = None  # with folds > 1: one fold only; None runs every fold.
+    val_fraction: float = 0.1  # with folds == 1.
+    image_size: int = 224
+    num_workers: int = 0  # grain worker processes (0: in the main process).
+    # Model.
+    model: str = "hmt"
+    preset: str = "small"
+    scan_impl: str = "auto"
+    # Optimisation.
+    epochs: int = 6
+    batch_size: int = 8
+    lr: float = 1e-3
+    seed: int = 0
+    max_steps_per_epoch: int | None = None  # truncate epochs (quick checks and tests).
+    max_consecutive_nonfinite: int = 20  # this many skipped steps in a row stop the run.
+    # Evaluation.
+    eval_batch_size: int = 8
+    num_grasps: int = 1  # top-k predicted grasps per image (top-1 is the protocol).
+    iou_mode: str = "raster"
+    iou_threshold: float = 0.25
+    # Checkpoints.
+    checkpoint_every_steps: int = 0  # 0: at the end of every epoch only.
+    keep_checkpoints: int = 3
+
+    def __post_init__(self):
+        def bad(field, value, allowed):
+            raise ValueError(f"--{field.replace('_', '-')} {value!r}: choose from {allowed}")
+
+        if self.dataset not in DATASET_DEFAULTS:
+            bad("dataset", self.dataset, tuple(DATASET_DEFAULTS))
+        if self.modality not in MODALITIES:
+            bad("modality", self.modality, MODALITIES)
+        if self.split not in SPLITS:
+            bad("split", self.split, SPLITS)
+        if self.model not in MODELS:
+            bad("model", self.model, MODELS)
+        if self.iou_mode not in IOU_MODES:
+            bad("iou_mode", self.iou_mode, IOU_MODES)
+        if self.folds < 1:
+            raise ValueError(f"--folds {self.folds}: must be >= 1")
+        if self.fold is not None and not 0 <= self.fold < self.folds:
+            raise ValueError(f"--fold {self.fold}: must be in [0, {self.folds}) for --folds {self.folds}")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f"--val-fraction {self.val_fraction}: must be in (0, 1)")
+        for name in ("epochs", "batch_size", "eval_batch_size", "num_grasps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be >= 1")
+        if self.lr <= 0:
+            raise ValueError(f"--lr {self.lr}: must be > 0")
+
+    @property
+    def in_channels(self) -> int:
+        return MODALITY_CHANNELS[self.modality]
+
+    @classmethod
+    def for_dataset(cls, dataset: str = "synthetic_grasp", **overrides) -> Config:
+        """The paper's settings for ``dataset``, then ``overrides`` (None values ignored)."""
+        if dataset not in DATASET_DEFAULTS:
+            raise ValueError(f"--dataset {dataset!r}: choose from {tuple(DATASET_DEFAULTS)}")
+        values = dict(DATASET_DEFAULTS[dataset])
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(dataset=dataset, **values)
+
+    def replace(self, **changes) -> Config:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)

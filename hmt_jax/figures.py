@@ -1,0 +1,72 @@
+"""PNG figures in the paper's style: grasps on the RGB image, then quality, angle and width maps.
+
+Drawn with OpenCV (already a dependency) so that no plotting library is needed on a robot.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+GT_COLOUR = (0, 200, 0)  # RGB
+PRED_COLOUR = (230, 30, 30)
+PRED_JAW_COLOUR = (30, 30, 230)
+
+
+def _colourise(m: np.ndarray, lo: float, hi: float, colormap=cv2.COLORMAP_JET) -> np.ndarray:
+    """(H, W) float -> (H, W, 3) uint8 RGB with a fixed range so figures are comparable."""
+    m = np.nan_to_num(np.asarray(m, np.float32), nan=lo)
+    scaled = np.clip((m - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
+    bgr = cv2.applyColorMap((255 * scaled).astype(np.uint8), colormap)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _polylines(img: np.ndarray, points: np.ndarray, colour, thickness=1):
+    """points (M, 4, 2) in (row, col) -> closed polygons drawn on img (RGB, in place)."""
+    for rect in np.asarray(points, np.float64):
+        if not np.all(np.isfinite(rect)):
+            continue
+        xy = np.round(rect[:, ::-1]).astype(np.int32).reshape(-1, 1, 2)  # (col, row) for cv2
+        cv2.polylines(img, [xy], True, colour, thickness, lineType=cv2.LINE_AA)
+
+
+def grasp_figure(rgb, q, angle, width, pred_points, gt_points=None, title: str = "") -> np.ndarray:
+    """rgb (H, W, 3) uint8; q, angle, width (H, W); pred_points (k, 4, 2); gt_points (M, 4, 2).
+
+    Returns an (H + 18, 4 W, 3) uint8 RGB panel: image with ground truth (green) and predicted
+    (red, jaws blue) rectangles, quality in [0, 1], angle in [-pi/2, pi/2], width in [0, 150].
+    """
+    rgb = np.ascontiguousarray(np.asarray(rgb, np.uint8)).copy()
+    h, w = rgb.shape[:2]
+    if gt_points is not None:
+        _polylines(rgb, gt_points, GT_COLOUR)
+    _polylines(rgb, pred_points, PRED_COLOUR, 2)
+    for rect in np.asarray(pred_points, np.float64):  # mark the jaws (edges p1-p2, p3-p0)
+        if np.all(np.isfinite(rect)):
+            for a, b in ((1, 2), (3, 0)):
+                pa = tuple(int(v) for v in np.round(rect[a, ::-1]))
+                pb = tuple(int(v) for v in np.round(rect[b, ::-1]))
+                cv2.line(rgb, pa, pb, PRED_JAW_COLOUR, 2, lineType=cv2.LINE_AA)
+    panels = [
+        rgb,
+        _colourise(q, 0.0, 1.0),
+        _colourise(angle, -np.pi / 2, np.pi / 2, cv2.COLORMAP_HSV),
+        _colourise(width, 0.0, 150.0),
+    ]
+    labels = ["grasps" + (f" {title}" if title else ""), "quality", "angle", "width"]
+    out = []
+    for p, label in zip(panels, labels, strict=True):
+        head = np.full((18, w, 3), 255, np.uint8)
+        cv2.putText(head, label, (3, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        out.append(np.concatenate([head, p[:h, :w]], axis=0))
+    return np.concatenate(out, axis=1)
+
+
+def save_png(path: str | Path, rgb_image: np.ndarray) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb_image, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"could not write {path}")
+    return path
