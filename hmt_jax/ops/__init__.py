@@ -1,11 +1,23 @@
 """Fast ops: the selective scan and the SS2D cross-scan plumbing."""
 
 from hmt_jax.ops.selective_scan import (
+    AUTO,
     IMPLS,
+    PallasConfig,
+    auto_impl,
     cross_merge,
     cross_scan,
     selective_scan,
     selective_scan_reference,
 )
 
-__all__ = ["IMPLS", "cross_merge", "cross_scan", "selective_scan", "selective_scan_reference"]
+__all__ = [
+    "AUTO",
+    "IMPLS",
+    "PallasConfig",
+    "auto_impl",
+    "cross_merge",
+    "cross_scan",
+    "selective_scan",
+    "selective_scan_reference",
+]
