@@ -1,0 +1,156 @@
+"""Network output -> grasps: GR-ConvNet's ``post_process_output`` and ``detect_grasps``
+(skumra/robotic-grasping@183c6f6 ``inference/post_process.py``, ``utils/dataset_processing/
+grasp.py``), batched over images.
+
+Smoothing is ``skimage.filters.gaussian(x, sigma, preserve_range=True)``, which is
+``scipy.ndimage.gaussian_filter(x, sigma, mode="nearest", truncate=4.0)`` in the input's float32;
+filtering a batch with sigma 0 on the batch axis performs the same passes per image, so the
+quality map is bit-identical to the reference's. Peaks follow skimage 0.26
+``peak_local_max(q, min_distance=20, threshold_abs=0.2, num_peaks=k)``:
+
+- candidates are pixels equal to the maximum of their 41x41 window (edges replicated), above
+  ``threshold_abs``, at least ``min_distance`` pixels from every border; an image whose pixels
+  all equal their window maximum (e.g. constant) has none;
+- candidates are ranked by value, ties in row-major order (a stable sort of the row-major list);
+- greedily, each candidate is kept unless within Chebyshev distance ``< min_distance`` of one
+  already kept, until ``num_peaks`` are kept (skimage's ``ensure_spacing``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+WIDTH_SCALE = 150.0  # the reference's post_process multiplies the width output by 150
+MIN_DISTANCE = 20
+THRESHOLD_ABS = 0.2
+
+
+def _smooth(x, sigma):
+    # x (N, H, W) float32; sigma 0 on the batch axis: scipy skips that axis entirely.
+    return ndimage.gaussian_filter(x, (0.0, sigma, sigma), mode="nearest", truncate=4.0)
+
+
+def post_process(raw):
+    """raw (N, 4, H, W) network ``[pos, cos, sin, width]`` -> q, angle, width, each (N, H, W).
+
+    float16 input is widened to float32 first (as skimage does); the results are float32.
+    angle = atan2(sin, cos) / 2 (sigma 2), q (sigma 2), width * 150 (sigma 1).
+    """
+    raw = np.asarray(raw)
+    if raw.ndim != 4 or raw.shape[1] != 4:
+        raise ValueError(f"raw must have shape (N, 4, H, W), got {raw.shape}")
+    raw = raw.astype(np.float32) if raw.dtype != np.float64 else raw
+    q = raw[:, 0]
+    ang = np.arctan2(raw[:, 2], raw[:, 1]) / 2.0
+    width = raw[:, 3] * WIDTH_SCALE
+    return _smooth(q, 2.0), _smooth(ang, 2.0), _smooth(width, 1.0)
+
+
+def post_process_reference(raw):
+    """Plain twin of :func:`post_process`: one 2-D image at a time."""
+    raw = np.asarray(raw)
+    raw = raw.astype(np.float32) if raw.dtype != np.float64 else raw
+    outs = []
+    for img in raw:
+        q = ndimage.gaussian_filter(img[0], 2.0, mode="nearest", truncate=4.0)
+        ang = ndimage.gaussian_filter(
+            np.arctan2(img[2], img[1]) / 2.0, 2.0, mode="nearest", truncate=4.0
+        )
+        w = ndimage.gaussian_filter(img[3] * WIDTH_SCALE, 1.0, mode="nearest", truncate=4.0)
+        outs.append((q, ang, w))
+    return tuple(np.stack(x) for x in zip(*outs, strict=True))
+
+
+def _candidates(q, min_distance, threshold_abs):
+    """Peak candidates of each image: mask (N, H, W) bool (skimage's mask before spacing)."""
+    size = 2 * min_distance + 1
+    qmax = ndimage.maximum_filter(q, size=(1, size, size), mode="nearest")
+    mask = q == qmax
+    trivial = mask.reshape(len(q), -1).all(1)  # every pixel a maximum: no peak at all
+    mask &= ~trivial[:, None, None]
+    mask &= q > threshold_abs
+    b = min_distance  # exclude_border=True means min_distance pixels on each side
+    if b:
+        mask[:, :b] = False
+        mask[:, -b:] = False
+        mask[:, :, :b] = False
+        mask[:, :, -b:] = False
+    return mask
+
+
+def peak_positions(q, num_peaks=1, min_distance=MIN_DISTANCE, threshold_abs=THRESHOLD_ABS):
+    """``peak_local_max`` of each image: q (N, H, W) -> (N, num_peaks, 2) int64, -1 padded."""
+    q = np.asarray(q)
+    n = len(q)
+    mask = _candidates(q, min_distance, threshold_abs)
+    img, rr, cc = np.nonzero(mask)  # image-major, row-major inside an image
+    vals = q[img, rr, cc]
+    order = np.lexsort((-vals, img))  # by image, then value descending; ties keep row-major
+    img, rr, cc = img[order], rr[order], cc[order]
+    counts = np.bincount(img, minlength=n)
+    cmax = int(counts.max()) if n else 0
+    out = np.full((n, num_peaks, 2), -1, dtype=np.int64)
+    if cmax == 0:
+        return out
+    # Pad each image's ranked candidates to (N, C).
+    rank = np.arange(len(img)) - np.repeat(np.cumsum(counts) - counts, counts)
+    cr = np.zeros((n, cmax), dtype=np.int64)
+    cc_ = np.zeros((n, cmax), dtype=np.int64)
+    live = np.zeros((n, cmax), dtype=bool)
+    cr[img, rank], cc_[img, rank], live[img, rank] = rr, cc, True
+    rows = np.arange(n)
+    for k in range(num_peaks):
+        # The best candidate not yet suppressed is kept; it suppresses its neighbours.
+        has = live.any(1)
+        first = live.argmax(1)
+        pr, pc = cr[rows, first], cc_[rows, first]
+        out[has, k, 0], out[has, k, 1] = pr[has], pc[has]
+        near = np.maximum(np.abs(cr - pr[:, None]), np.abs(cc_ - pc[:, None])) < min_distance
+        live &= ~near
+        if not live.any():
+            break
+    return out
+
+
+def _rows_from_peaks(peaks, angle, width):
+    n, k, _ = peaks.shape
+    out = np.full((n, k, 5), np.nan)
+    i, j = np.nonzero(peaks[..., 0] >= 0)
+    r, c = peaks[i, j, 0], peaks[i, j, 1]
+    length = width[i, r, c]  # the reference: g.length = width_img[peak]; g.width = length / 2
+    out[i, j] = np.stack([r, c, angle[i, r, c], length, length / 2], axis=-1)
+    return out
+
+
+def detect_grasps(q, angle, width, num_peaks=1):
+    """Grasps at the quality peaks: q, angle, width (N, H, W) -> (N, num_peaks, 5) float64.
+
+    Rows ``[row, col, angle, length, width]`` with length = width map at the peak and width =
+    length / 2 (the reference's jaw); NaN rows where an image has fewer peaks.
+    """
+    q = np.asarray(q)
+    if q.ndim != 3:
+        raise ValueError(f"q must have shape (N, H, W), got {q.shape}")
+    peaks = peak_positions(q, num_peaks)
+    return _rows_from_peaks(peaks, np.asarray(angle), np.asarray(width))
+
+
+def detect_grasps_reference(q, angle, width, num_peaks=1):
+    """Plain twin of :func:`detect_grasps`: one image at a time, candidates one by one."""
+    q = np.asarray(q)
+    n = len(q)
+    peaks = np.full((n, num_peaks, 2), -1, dtype=np.int64)
+    for i in range(n):
+        mask = _candidates(q[i : i + 1], MIN_DISTANCE, THRESHOLD_ABS)[0]
+        coords = np.argwhere(mask)
+        coords = coords[np.argsort(-q[i][mask], kind="stable")]
+        kept = []
+        for p in coords:
+            if all(np.max(np.abs(p - o)) >= MIN_DISTANCE for o in kept):
+                kept.append(p)
+            if len(kept) == num_peaks:
+                break
+        for j, p in enumerate(kept):
+            peaks[i, j] = p
+    return _rows_from_peaks(peaks, np.asarray(angle), np.asarray(width))
