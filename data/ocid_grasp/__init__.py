@@ -1,0 +1,1 @@
+"""ocid_grasp dataset."""

@@ -1,0 +1,309 @@
+"""grain input pipelines over the TFDS data sources: shuffled, multi-worker, checkpointable.
+
+``make_task(config)`` is what training uses::
+
+    task = make_task(config, workdir="runs/x")   # builds the dataset if needed, splits it
+    it = task.train_iterator(num_epochs=config.epochs, seed=config.seed)
+    batch = next(it)                             # {"image": (B, S, S, C), "target": (B, S, S, 4)}
+    state = it.get_state()                       # JSON-serialisable; it.set_state(state) resumes
+    for eval_batch in task.eval_batches(pad_to_multiple=n_devices): ...
+
+Train batches: ``image`` (B, S, S, C) float32 and ``target`` (B, S, S, 4) float32
+[pos, cos 2a, sin 2a, width / 150] (``hmt_jax.grasp.targets.training_targets``), with the
+protocol's random rotation and zoom; ``B`` is always the full batch (the remainder of the last
+epoch is dropped). Eval batches (no augmentation): ``image``, ``gt_points`` (B, M, 4, 2)
+float32 (row, col) zero-padded to the batch's largest count rounded up to a multiple of 8,
+``gt_count`` (B,) int32, ``rgb`` (B, S, S, 3) uint8, ``index`` (B,) int64 record index, and
+``valid`` (B,) bool, False on the examples that pad the last batch to ``pad_to_multiple``.
+
+Randomness: the shuffle (reshuffled every epoch) and each example's rotation / zoom derive
+from ``seed`` and the element's position in the stream, so an iterator restored with
+``set_state`` continues exactly where the saved one was, mid-epoch included, as long as it
+was built with the same split, seed, batch size and worker count.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import grain
+import numpy as np
+
+from hmt_jax.data import builders, splits, transforms
+
+EVAL_POINTS_MULTIPLE = 8
+
+
+class IndexedSource(grain.sources.RandomAccessDataSource):
+    """The records ``indices`` of a TFDS data source, each dict gaining its record ``index``."""
+
+    def __init__(self, source, indices):
+        self._source = source
+        self._indices = np.asarray(indices, np.int64)
+
+    def __len__(self) -> int:
+        return len(self._indices)
+
+    def __getitem__(self, i):
+        idx = int(self._indices[i])
+        ex = dict(self._source[idx])
+        ex["index"] = idx
+        return ex
+
+    def __repr__(self) -> str:
+        return f"IndexedSource({self._source!r}, {len(self)} records)"
+
+
+class TrainTransform(grain.transforms.RandomMap):
+    """Decoded example -> {"image", "target"} with a random protocol rotation and zoom."""
+
+    def __init__(self, protocol: transforms.Protocol, modality: str, width_scale: float = 150.0):
+        self.protocol = protocol
+        self.modality = modality
+        self.width_scale = width_scale
+
+    def random_map(self, element: dict, rng: np.random.Generator) -> dict:
+        from hmt_jax.grasp.targets import training_targets
+
+        p = self.protocol
+        k = int(rng.choice(p.rotations))
+        z = float(rng.uniform(*p.zoom))
+        rgb, depth, pts = transforms.apply(element, p, k, z)
+        target = training_targets(pts, len(pts), (p.size, p.size), width_scale=self.width_scale)
+        return {
+            "image": transforms.network_input(rgb, depth, self.modality),
+            "target": np.asarray(target, np.float32),
+        }
+
+
+class EvalTransform(grain.transforms.Map):
+    """Decoded example -> un-augmented input, its rectangles in the input frame, and the RGB."""
+
+    def __init__(self, protocol: transforms.Protocol, modality: str):
+        self.protocol = protocol
+        self.modality = modality
+
+    def map(self, element: dict) -> dict:
+        rgb, depth, pts = transforms.apply(element, self.protocol)
+        return {
+            "image": transforms.network_input(rgb, depth, self.modality),
+            "gt_points": pts,
+            "gt_count": np.int32(len(pts)),
+            "rgb": rgb,
+            "index": np.int64(element["index"]),
+        }
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalBatcher:
+    """Stacks eval elements, zero-padding ``gt_points`` to a common count (multiple of 8)."""
+
+    multiple: int = EVAL_POINTS_MULTIPLE
+
+    def __call__(self, elements) -> dict:
+        m = max(int(e["gt_count"]) for e in elements)
+        m = -(-m // self.multiple) * self.multiple
+        pts = np.zeros((len(elements), m, 4, 2), np.float32)
+        for i, e in enumerate(elements):
+            pts[i, : e["gt_count"]] = e["gt_points"]
+        return {
+            "image": np.stack([e["image"] for e in elements]),
+            "gt_points": pts,
+            "gt_count": np.array([e["gt_count"] for e in elements], np.int32),
+            "rgb": np.stack([e["rgb"] for e in elements]),
+            "index": np.array([e["index"] for e in elements], np.int64),
+            "valid": np.ones(len(elements), bool),
+        }
+
+
+def pad_batch(batch: dict, size: int) -> dict:
+    """Pad an eval batch to ``size`` rows by repeating row 0, with ``valid`` False there."""
+    n = len(batch["index"])
+    if n == size:
+        return batch
+    out = {}
+    for k, v in batch.items():
+        extra = np.repeat(v[:1], size - n, axis=0)
+        if k == "valid":
+            extra = np.zeros_like(extra)
+        out[k] = np.concatenate([v, extra])
+    return out
+
+
+def _read_options(num_threads: int | None, buffer: int) -> grain.ReadOptions:
+    return grain.ReadOptions(num_threads=num_threads or 4, prefetch_buffer_size=buffer)
+
+
+def train_dataset(
+    source,
+    indices,
+    protocol: transforms.Protocol,
+    modality: str,
+    batch_size: int,
+    *,
+    num_epochs: int | None = None,
+    seed: int = 0,
+    num_workers: int = 0,
+    num_threads: int | None = None,
+) -> grain.IterDataset:
+    """Shuffled (every epoch), augmented, batched train stream; ``num_epochs=None``: endless.
+
+    ``num_workers > 0`` runs the decoding and augmentation in that many processes
+    (``mp_prefetch``); its iterator state then records each worker's position.
+    """
+    ds = (
+        grain.MapDataset.source(IndexedSource(source, indices))
+        .seed(seed)
+        .shuffle()
+        .repeat(num_epochs)
+        .random_map(TrainTransform(protocol, modality))
+        .batch(batch_size, drop_remainder=True)
+    )
+    # Elements are whole batches here, so a small buffer already keeps every thread busy.
+    it = ds.to_iter_dataset(_read_options(num_threads, buffer=4))
+    if num_workers > 0:
+        it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers))
+    return it
+
+
+def eval_dataset(
+    source,
+    indices,
+    protocol: transforms.Protocol,
+    modality: str,
+    batch_size: int,
+    *,
+    num_threads: int | None = None,
+) -> grain.IterDataset:
+    """The validation records in order, un-augmented, batched with :class:`EvalBatcher`."""
+    ds = (
+        grain.MapDataset.source(IndexedSource(source, indices))
+        .map(EvalTransform(protocol, modality))
+        .batch(batch_size, batch_fn=EvalBatcher())
+    )
+    return ds.to_iter_dataset(_read_options(num_threads, buffer=4))
+
+
+@dataclasses.dataclass
+class GraspTask:
+    """A dataset split for one training run (one fold): sources, indices and loaders."""
+
+    name: str
+    source: Any  # random-access TFDS data source of the whole dataset
+    train_indices: np.ndarray
+    val_indices: np.ndarray
+    protocol: transforms.Protocol
+    modality: str
+    batch_size: int
+    eval_batch_size: int
+    num_workers: int = 0
+    num_threads: int | None = None
+    split_report: dict = dataclasses.field(default_factory=dict)
+    build_summary: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def train_size(self) -> int:
+        return len(self.train_indices)
+
+    @property
+    def val_size(self) -> int:
+        return len(self.val_indices)
+
+    def train_dataset(self, num_epochs: int | None = None, seed: int = 0) -> grain.IterDataset:
+        return train_dataset(
+            self.source,
+            self.train_indices,
+            self.protocol,
+            self.modality,
+            self.batch_size,
+            num_epochs=num_epochs,
+            seed=seed,
+            num_workers=self.num_workers,
+            num_threads=self.num_threads,
+        )
+
+    def train_iterator(self, num_epochs: int | None = None, seed: int = 0):
+        """A checkpointable iterator over train batches (``get_state`` / ``set_state``)."""
+        return iter(self.train_dataset(num_epochs, seed))
+
+    def eval_batches(self, pad_to_multiple: int = 1, batch_size: int | None = None):
+        """Yields eval batches of the validation split; the last one padded (``valid``)."""
+        bs = batch_size or self.eval_batch_size
+        bs = -(-bs // pad_to_multiple) * pad_to_multiple
+        ds = eval_dataset(
+            self.source,
+            self.val_indices,
+            self.protocol,
+            self.modality,
+            bs,
+            num_threads=self.num_threads,
+        )
+        for batch in ds:
+            yield pad_batch(batch, -(-len(batch["index"]) // pad_to_multiple) * pad_to_multiple)
+
+
+def default_data_dir(workdir: str | Path | None = None) -> Path:
+    """Where datasets are built when no ``data_dir`` is given: ``workdir/../tfds``."""
+    if workdir is not None:
+        return Path(workdir).expanduser().resolve().parent / "tfds"
+    return Path("~/tensorflow_datasets").expanduser()
+
+
+def make_task(config=None, *, workdir: str | Path | None = None, **overrides) -> GraspTask:
+    """Build (if needed), load and split the dataset a run configuration asks for.
+
+    ``config`` is any object with the fields of ``hmt_jax.config.Config`` (dataset,
+    dataset_config, data_dir, manual_dir, modality, split, folds, fold, val_fraction,
+    image_size, num_workers, batch_size, eval_batch_size, seed); ``overrides`` replace them.
+    """
+    fields = dict(
+        dataset="synthetic_grasp",
+        dataset_config=None,
+        data_dir=None,
+        manual_dir=None,
+        modality="rgbd",
+        split="image",
+        folds=1,
+        fold=None,
+        val_fraction=0.1,
+        image_size=224,
+        num_workers=0,
+        batch_size=8,
+        eval_batch_size=8,
+        seed=0,
+    )
+    cfg = {k: getattr(config, k, v) if config is not None else v for k, v in fields.items()}
+    cfg.update(overrides)
+    name = cfg["dataset"]
+    data_dir = Path(cfg["data_dir"]).expanduser() if cfg["data_dir"] else default_data_dir(workdir)
+    builder = builders.prepare(name, data_dir, cfg["manual_dir"], cfg["dataset_config"])
+    meta = builder.info.metadata
+    n = builder.info.splits[builders.DEFAULT_SPLIT].num_examples
+    train, val, report = splits.split_indices(
+        n,
+        cfg["split"],
+        groups=meta.get("groups") if cfg["split"] == "object" else None,
+        folds=cfg["folds"],
+        fold=cfg["fold"] or 0,
+        val_fraction=cfg["val_fraction"],
+        seed=cfg["seed"],
+    )
+    report.update(
+        dataset=name, config=builder.builder_config.name if builder.builder_config else None
+    )
+    protocol = transforms.PROTOCOLS[name].with_size(cfg["image_size"])
+    return GraspTask(
+        name=name,
+        source=builder.as_data_source(split=builders.DEFAULT_SPLIT),
+        train_indices=train,
+        val_indices=val,
+        protocol=protocol,
+        modality=cfg["modality"],
+        batch_size=cfg["batch_size"],
+        eval_batch_size=cfg["eval_batch_size"],
+        num_workers=cfg["num_workers"],
+        split_report=report,
+        build_summary=builders.build_summary(builder),
+    )
