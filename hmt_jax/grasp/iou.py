@@ -51,6 +51,9 @@ def _rect_iou(pred_points, gt_points, mode, angle_threshold, valid):
         if x.ndim < 2 or x.shape[-2:] != (4, 2):
             raise ValueError(f"{name} must have shape (..., 4, 2), got {x.shape}")
     lead = np.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+    if lead == ():  # one pair: compute it as a batch of one
+        v = None if valid is None else np.reshape(valid, (1,))
+        return _rect_iou(a[None], b[None], mode, angle_threshold, v)[0]
     cand = angle_gate(a, b, angle_threshold)  # (lead)
     if valid is not None:
         cand = cand & valid

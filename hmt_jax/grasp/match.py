@@ -40,10 +40,10 @@ def _masks(det, det_count, gt_points, gt_count):
     m = gt.shape[1]
     det_ok = ~np.isnan(det).any(-1)  # (N, K) NaN rows are "no detection"
     if det_count is not None:
-        det_ok &= np.arange(k)[None, :] < np.asarray(det_count).reshape(n, 1)
+        det_ok &= np.arange(k)[None, :] < np.broadcast_to(det_count, (n,))[:, None]
     if gt_count is None:
         gt_count = count_from_padding(gt)
-    gt_ok = np.arange(m)[None, :] < np.asarray(gt_count).reshape(n, 1)  # (N, M)
+    gt_ok = np.arange(m)[None, :] < np.broadcast_to(gt_count, (n,))[:, None]  # (N, M)
     return det, gt, det_ok, gt_ok
 
 
