@@ -86,6 +86,8 @@ def cross_scan(x: jax.Array) -> jax.Array:
 
     k=0 row-major (l = h*W + w); k=1 column-major (l = w*H + h); k=2, k=3 those reversed.
     """
+    if x.ndim != 4:
+        raise ValueError(f"x must be (B, D, H, W), got shape {x.shape}")
     b, d, h, w = x.shape
     rows = x.reshape(b, d, h * w)
     cols = jnp.swapaxes(x, 2, 3).reshape(b, d, h * w)

@@ -1,0 +1,219 @@
+"""Selective scan: every implementation against the mamba fixtures and against ``reference``.
+
+The Pallas kernel is tested separately (tests/test_selective_scan_pallas.py) because its
+interpreter is slow; here the XLA implementations get the full sweep.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import fixture_paths
+
+from hmt_jax.ops import IMPLS, auto_impl, selective_scan
+from hmt_jax.ops.scan_associative import make_chunked
+from hmt_jax.ops.scan_fused import make_fused
+from hmt_jax.tools.checks_ops import run_impl
+from hmt_jax.tools.parity import load_fixture, scale_error
+
+XLA_IMPLS = ["reference", "associative", "chunked", "fused"]
+NAMES = ("u", "delta", "A", "B", "C", "D", "z", "delta_bias")
+# float32: every impl sums the same terms in another order; observed <= 5e-7 of scale, and
+# the project's float32 parity bound is 1e-5.
+TOL_F32 = 1e-5
+# bfloat16 inputs: both sides compute in float32 from the same bf16 inputs and round the
+# result to bf16 once, so they differ by at most one bf16 ulp (2^-8 = 3.9e-3 of the value)
+# where the float32 results straddle a rounding boundary; 1e-2 of scale allows that.
+TOL_BF16 = 1e-2
+
+
+def make_inputs(seed, b, d, n, l, groups, *, with_d, with_z, with_bias, dtype=jnp.float32):
+    """Random scan inputs; groups=0 gives ungrouped (B, N, L) B/C."""
+    r = np.random.default_rng(seed)
+    bc = (b, n, l) if groups == 0 else (b, groups, n, l)
+    out = {
+        "u": r.standard_normal((b, d, l)),
+        "delta": r.standard_normal((b, d, l)) * 0.5,
+        # negative, spread like S4D-real: strong and weak decays
+        "A": -np.exp(r.uniform(-1, 1.5, (d, n))),
+        "B": r.standard_normal(bc),
+        "C": r.standard_normal(bc),
+        "D": r.standard_normal(d) if with_d else None,
+        "z": r.standard_normal((b, d, l)) if with_z else None,
+        "delta_bias": r.uniform(-2, 0, d) if with_bias else None,
+    }
+    return {k: None if v is None else jnp.asarray(v, dtype) for k, v in out.items()}
+
+
+def value_and_grads(fn, a, softplus, cot):
+    """out and the gradients of sum(out * cot) for every input that is not None (jitted:
+    one compile instead of eager op-by-op dispatch)."""
+    present = {k: v for k, v in a.items() if v is not None}
+
+    @jax.jit
+    def run(p, cot):
+        def f(p):
+            full = {**{k: None for k in NAMES}, **p}
+            return fn(*(full[k] for k in NAMES), softplus)
+
+        out, vjp = jax.vjp(f, p)
+        return out, vjp(cot.astype(out.dtype))[0]
+
+    return run(present, cot)
+
+
+# (b, d, n, l, groups, with_d, with_z, with_bias, softplus), chunk used by chunked/fused
+SWEEP = [
+    pytest.param((1, 4, 3, 1, 0, False, False, False, False), 4, id="L1-ungrouped-plain"),
+    pytest.param((2, 8, 4, 13, 4, True, True, True, True), 4, id="L13prime-G4-all-b2"),
+    pytest.param((1, 6, 5, 20, 1, True, False, False, True), 8, id="L20-chunk8-G1-D"),
+    pytest.param((3, 4, 2, 7, 2, False, True, True, False), 3, id="L7-chunk3-G2-z-bias-b3"),
+]
+
+
+def _impl_fn(name, chunk):
+    if name == "chunked":
+        return make_chunked(chunk)
+    if name == "fused":
+        return make_fused(chunk)
+    return IMPLS[name]
+
+
+# bf16 on the two cases with every option on, to keep the suite short
+DTYPED = [pytest.param(*p.values, jnp.float32, id=f"f32-{p.id}") for p in SWEEP] + [
+    pytest.param(*p.values, jnp.bfloat16, id=f"bf16-{p.id}") for p in SWEEP[1::2]
+]
+
+
+@pytest.mark.parametrize("case,chunk,dtype", DTYPED)
+def test_sweep_against_reference(case, chunk, dtype):
+    b, d, n, l, groups, with_d, with_z, with_bias, softplus = case
+    a = make_inputs(
+        0, b, d, n, l, groups, with_d=with_d, with_z=with_z, with_bias=with_bias, dtype=dtype
+    )
+    cot = jnp.asarray(np.random.default_rng(1).standard_normal((b, d, l)), jnp.float32)
+    want, want_g = value_and_grads(IMPLS["reference"], a, softplus, cot)
+    tol = TOL_F32 if dtype == jnp.float32 else TOL_BF16
+    assert want.dtype == dtype and want.shape == (b, d, l)
+    for name in XLA_IMPLS[1:]:
+        got, got_g = value_and_grads(_impl_fn(name, chunk), a, softplus, cot)
+        assert got.dtype == dtype, name
+        err = scale_error(np.asarray(got, np.float32), np.asarray(want, np.float32))
+        assert err <= tol, f"{name} out {err:.2e}"
+        assert set(got_g) == set(want_g)
+        for k in want_g:
+            assert got_g[k].dtype == a[k].dtype, (name, k)
+            err = scale_error(np.asarray(got_g[k], np.float32), np.asarray(want_g[k], np.float32))
+            assert err <= tol, f"{name} grad/{k} {err:.2e}"
+
+
+@pytest.mark.parametrize("path", fixture_paths("selective_scan"), ids=lambda p: p.stem)
+@pytest.mark.parametrize("impl", XLA_IMPLS)
+def test_fixture(path, impl):
+    fx = load_fixture(path)
+    arrays = {k: jnp.asarray(fx[f"input/{k}"]) for k in NAMES if f"input/{k}" in fx}
+    out, grads = run_impl(impl, arrays, True, fx["cotangent"])
+    assert scale_error(out, fx["output/out"]) <= TOL_F32
+    assert set(grads) == set(arrays)
+    for k in arrays:
+        assert scale_error(grads[k], fx[f"grad/{k}"]) <= TOL_F32, k
+
+
+def test_bf16_is_close_to_float32_truth():
+    """bf16 inputs are computed in float32: the output is the f32 result rounded to bf16."""
+    a = make_inputs(3, 2, 8, 4, 16, 4, with_d=True, with_z=True, with_bias=True)
+    a16 = {k: None if v is None else v.astype(jnp.bfloat16) for k, v in a.items()}
+    a32 = {k: None if v is None else v.astype(jnp.float32) for k, v in a16.items()}
+    for impl in XLA_IMPLS[1:]:
+        y16 = selective_scan(*(a16[k] for k in NAMES), True, impl=impl)
+        y32 = selective_scan(*(a32[k] for k in NAMES), True, impl=impl)
+        # exactly one rounding of the float32 result: within half a bf16 ulp (2^-9)
+        rel = np.abs(np.asarray(y16, np.float32) - np.asarray(y32)) / np.maximum(
+            np.abs(np.asarray(y32)), 1e-30
+        )
+        assert float(rel.max()) <= 2.0**-8, impl
+
+
+def test_long_sequence_default_chunks():
+    """L = 300: the default chunk lengths, several chunks and a padded tail."""
+    a = make_inputs(5, 1, 8, 4, 300, 2, with_d=True, with_z=False, with_bias=True)
+    cot = jnp.asarray(np.random.default_rng(2).standard_normal((1, 8, 300)), jnp.float32)
+    want, want_g = value_and_grads(IMPLS["reference"], a, True, cot)
+    for name in ("chunked", "fused"):
+        got, got_g = value_and_grads(IMPLS[name], a, True, cot)
+        assert scale_error(got, want) <= TOL_F32, name
+        for k in want_g:
+            assert scale_error(got_g[k], want_g[k]) <= TOL_F32, (name, k)
+
+
+def test_jit_vmap_grad():
+    a = make_inputs(7, 2, 4, 3, 9, 2, with_d=True, with_z=True, with_bias=True)
+    stack = {k: jnp.stack([v, 2 * v]) for k, v in a.items()}  # a leading vmapped axis
+    for impl in XLA_IMPLS[1:]:
+
+        def f(*args, impl=impl):
+            return selective_scan(*args, True, impl=impl)
+
+        ref = jnp.stack([f(*(a[k] for k in NAMES)), f(*(2 * a[k] for k in NAMES))])  # (2, B, D, L)
+        got = jax.jit(jax.vmap(f))(*(stack[k] for k in NAMES))
+        assert scale_error(got, ref) <= TOL_F32, impl
+        # grad of a scalar through jit and vmap matches the per-example grads summed
+        loss = lambda *args, f=f: jnp.sum(jax.vmap(f)(*args) ** 2)  # noqa: E731
+        g = jax.jit(jax.grad(loss, argnums=(0, 2)))(*(stack[k] for k in NAMES))
+        want = value_and_grads(IMPLS["reference"], a, True, 2 * ref[0])[1]
+        assert scale_error(g[0][0], want["u"]) <= TOL_F32, impl
+        assert scale_error(g[1][0], want["A"]) <= TOL_F32, impl
+
+
+def _max_intermediate(jaxpr) -> int:
+    """Largest array (element count) any equation of a jaxpr or its sub-jaxprs produces."""
+    best = 0
+    for eqn in jaxpr.eqns:
+        for v in eqn.outvars:
+            best = max(best, int(np.prod(getattr(v.aval, "shape", ()))))
+        for p in eqn.params.values():
+            for sub in p if isinstance(p, (list, tuple)) else (p,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    best = max(best, _max_intermediate(inner))
+    return best
+
+
+@pytest.mark.parametrize("impl", ["fused", "chunked"])
+def test_never_materialises_full_state_sequence(impl):
+    """Forward and backward of fused/chunked hold no (B, D, L, N)-sized array, the
+    associative and reference implementations do (so the probe sees such arrays)."""
+    b, d, n, l = 1, 16, 4, 256
+    a = make_inputs(0, b, d, n, l, 2, with_d=True, with_z=True, with_bias=True)
+
+    def fwd_bwd(fn):
+        return lambda *x: jax.grad(lambda *y: jnp.sum(fn(*y, True)), argnums=range(8))(*x)
+
+    full = b * d * n * l
+    args = [a[k] for k in NAMES]
+    size = _max_intermediate(jax.make_jaxpr(fwd_bwd(_impl_fn(impl, 32)))(*args).jaxpr)
+    # the largest arrays left are the inputs (B, D, L) = full / N, and chunk states
+    assert size <= full // n, f"{impl} holds an array of {size} elements (full {full})"
+    size_ref = _max_intermediate(jax.make_jaxpr(fwd_bwd(IMPLS["associative"]))(*args).jaxpr)
+    assert size_ref >= full
+
+
+def test_dispatch_errors_and_auto():
+    a = make_inputs(0, 1, 4, 2, 5, 0, with_d=False, with_z=False, with_bias=False)
+    args = [a[k] for k in ("u", "delta", "A", "B", "C")]
+    with pytest.raises(ValueError, match="unknown selective_scan impl 'nope'"):
+        selective_scan(*args, impl="nope")
+    with pytest.raises(ValueError, match="delta must be"):
+        selective_scan(args[0], args[1][..., :4], *args[2:])
+    with pytest.raises(ValueError, match="B must be"):
+        selective_scan(*args[:3], args[3][:, :1], args[4])
+    with pytest.raises(ValueError, match="G dividing D=4"):
+        bad = jnp.zeros((1, 3, 2, 5))  # 3 groups do not divide D = 4
+        selective_scan(*args[:3], bad, bad)
+    assert auto_impl("cpu") == "fused"
+    assert auto_impl() in IMPLS
+    y_auto = selective_scan(*args)
+    y_ref = selective_scan(*args, impl="reference")
+    assert scale_error(y_auto, y_ref) <= TOL_F32
