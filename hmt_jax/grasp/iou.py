@@ -17,6 +17,8 @@ import numpy as np
 
 from hmt_jax.grasp.geometry import angle_gate
 from hmt_jax.grasp.raster import (
+    _convex_setup,
+    _take_setup,
     bbox_rows_cols,
     polygon_areas,
     polygon_intersections,
@@ -60,20 +62,24 @@ def _rect_iou(pred_points, gt_points, mode, angle_threshold, valid):
     cand = np.broadcast_to(cand, lead)
     iou = np.zeros(lead, dtype=np.float64)
     if mode == "raster":
-        # Areas once per rectangle (not per pair): a ground-truth set is shared by K detections.
-        area_a = polygon_areas(a)
-        area_b = polygon_areas(b)
+        # Integer scan boxes must overlap for any common pixel: a cheap filter before areas.
         ar0, ar1, ac0, ac1 = bbox_rows_cols(a)
         br0, br1, bc0, bc1 = bbox_rows_cols(b)
-        cand = cand & (area_a > 0) & (area_b > 0)
-        cand &= (np.maximum(ar0, br0) <= np.minimum(ar1, br1)) & (
-            np.maximum(ac0, bc0) <= np.minimum(ac1, bc1)
-        )
+        cand = cand & (np.maximum(ar0, br0) <= np.minimum(ar1, br1))
+        cand &= np.maximum(ac0, bc0) <= np.minimum(ac1, bc1)
+        # Areas once per rectangle that takes part in some pair (not once per pair): a
+        # ground-truth set is shared by K detections and a detection by M rectangles.
+        ua, area_a, ia_map = _unique_operand(a, _needed(cand, a.shape[:-2]))
+        ub, area_b, ib_map = _unique_operand(b, _needed(cand, b.shape[:-2]))
+        cand &= (area_a > 0) & (area_b > 0)
         idx = np.nonzero(cand)
         if idx[0].size:
-            pa = np.broadcast_to(a, lead + (4, 2))[idx]  # (P, 4, 2): only the pairs that count
-            pb = np.broadcast_to(b, lead + (4, 2))[idx]
-            inter = polygon_intersections(pa, pb)
+            ia = np.broadcast_to(ia_map, lead)[idx]  # which needed rectangle each pair uses
+            ib = np.broadcast_to(ib_map, lead)[idx]
+            inter = polygon_intersections(
+                ua["points"][ia], ub["points"][ib],
+                _take_setup(ua["setup"], ia), _take_setup(ub["setup"], ib),
+            )  # fmt: skip
             union = np.broadcast_to(area_a, lead)[idx] + np.broadcast_to(area_b, lead)[idx] - inter
             iou[idx] = inter / union
         return iou
@@ -83,6 +89,28 @@ def _rect_iou(pred_points, gt_points, mode, angle_threshold, valid):
         pb = np.broadcast_to(b, lead + (4, 2))[idx]
         iou[idx] = polygon_iou_exact(pa, pb)
     return iou
+
+
+def _needed(cand, shape):
+    """Which entries of an operand of shape ``shape`` (broadcast to cand's) appear in a pair."""
+    pad = (1,) * (cand.ndim - len(shape)) + tuple(shape)
+    axes = tuple(i for i, (s, c) in enumerate(zip(pad, cand.shape, strict=True)) if s != c)
+    return cand.any(axis=axes, keepdims=True).reshape(shape) if axes else cand.reshape(shape)
+
+
+def _unique_operand(points, needed):
+    """The needed rectangles of one operand, their setup, areas and an index map.
+
+    points (..., 4, 2), needed (...,) -> (dict(points (Q, 4, 2), setup), area (...,) zero where
+    not needed, map (...,) int64 into the Q needed rectangles).
+    """
+    sel = points[needed]  # (Q, 4, 2)
+    setup = _convex_setup(sel)
+    area = np.zeros(points.shape[:-2], dtype=np.int64)
+    area[needed] = polygon_areas(sel, setup=setup)
+    index = np.zeros(points.shape[:-2], dtype=np.int64)
+    index[needed] = np.arange(len(sel))
+    return {"points": sel, "setup": setup}, area, index
 
 
 def rect_iou_reference(pred_points, gt_points, mode="raster", angle_threshold=np.pi / 6):

@@ -67,11 +67,16 @@ def bbox_rows_cols(points, shape=None):
     Empty boxes (``r0 > r1``) come out for NaN polygons and polygons outside ``shape``.
     """
     points = np.asarray(points, dtype=np.float64)
+    lo = points[..., 0, :]  # (..., 2) running (row, col) minimum over vertices
+    hi = points[..., 0, :]
+    for i in range(1, points.shape[-2]):  # elementwise: faster than a reduce over 4
+        lo = np.minimum(lo, points[..., i, :])
+        hi = np.maximum(hi, points[..., i, :])
     with np.errstate(invalid="ignore"):
-        r0 = np.maximum(0.0, np.floor(points[..., 0].min(-1)))
-        r1 = np.ceil(points[..., 0].max(-1))
-        c0 = np.maximum(0.0, np.floor(points[..., 1].min(-1)))
-        c1 = np.ceil(points[..., 1].max(-1))
+        r0 = np.maximum(0.0, np.floor(lo[..., 0]))
+        r1 = np.ceil(hi[..., 0])
+        c0 = np.maximum(0.0, np.floor(lo[..., 1]))
+        c1 = np.ceil(hi[..., 1])
     if shape is not None:
         r1 = np.minimum(r1, shape[0] - 1)
         c1 = np.minimum(c1, shape[1] - 1)
@@ -203,12 +208,14 @@ def _convex_setup(points):
     P, V, _ = points.shape
     Y = points[..., 0]  # (P, V)
     X = points[..., 1]
-    dY = Y - np.roll(Y, 1, axis=1)
-    dX = X - np.roll(X, 1, axis=1)
+    prev = np.roll(np.arange(V), 1)  # vertex i-1 (indexing: faster than np.roll on arrays)
+    nxt = np.roll(np.arange(V), -1)
+    dY = Y - Y[:, prev]
+    dX = X - X[:, prev]
     C = X * dY - Y * dX
     horiz = dY == 0
     dYs = np.where(horiz, 1.0, dY)
-    turn = dX * np.roll(dY, -1, axis=1) - dY * np.roll(dX, -1, axis=1)  # (P, V)
+    turn = dX * dY[:, nxt] - dY * dX[:, nxt]  # (P, V)
     # Reductions over the 4 vertices as explicit column sums: numpy's reduce over a short axis
     # is many times slower than a few elementwise ops.
     with np.errstate(invalid="ignore"):
@@ -222,16 +229,18 @@ def _convex_setup(points):
     n_left = _col_sum(left.astype(np.int64))
     n_right = _col_sum(right.astype(np.int64))
     convex &= (n_left > 0) & (n_right > 0)
+    # Each side's edges into slots 0..k-1 (rank = running count), padded with its first edge.
+    lines = np.stack([C, dX, dYs], axis=-1)  # (P, V, 3)
+    prow = np.arange(P)[:, None]
     slots = {}
     for name, side, cnt in (("lo", left, n_left), ("hi", right, n_right)):
-        order = np.argsort(~side, axis=1, kind="stable")  # that side's edges first
         k = max(1, int(cnt[convex].max())) if convex.any() else 1
-        j = np.minimum(np.arange(k)[None, :], np.maximum(cnt[:, None] - 1, 0))
-        j = np.where(np.arange(k)[None, :] < cnt[:, None], j, 0)  # pad with the first edge
-        e = np.take_along_axis(order, j, axis=1)  # (P, k) edge indices
-        slots[name] = tuple(
-            np.take_along_axis(a, e, axis=1).T[:, :, None].copy() for a in (C, dX, dYs)
-        )  # each (k, P, 1)
+        e = np.broadcast_to(side.argmax(1)[:, None], (P, k)).copy()  # (P, k) edge indices
+        rank = np.cumsum(side, axis=1) - 1
+        pp, vv = np.nonzero(side & (rank < k))
+        e[pp, rank[pp, vv]] = vv
+        g = lines[prow, e]  # (P, k, 3)
+        slots[name] = tuple(np.ascontiguousarray(g[..., j].T)[:, :, None] for j in range(3))
     flat = points.reshape(P, 2 * V)
     integer = _col_all((flat == np.rint(flat)) & (np.abs(flat) < _EXACT_INT))
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -298,6 +307,36 @@ def _take_setup(c: dict, idx) -> dict:
     return out
 
 
+def _fast_spans(rows, c: dict, width=None):
+    """Half-plane runs: rows (P, R), setup c -> lo, hi (P, R) and redo (P, R) bool or None."""
+    b_lo = _bound(c["slots"]["lo"], rows, np.maximum)  # (P, R)
+    b_hi = _bound(c["slots"]["hi"], rows, np.minimum)
+    inside = (rows >= c["ymin"][:, None]) & (rows <= c["ymax"][:, None])
+    lo = np.where(inside, np.ceil(b_lo), np.inf)
+    hi = np.where(inside, np.floor(b_hi), -np.inf)
+    redo = None if c["convex"].all() else ~c["convex"][:, None] & (rows >= 0)
+    tol = c["tol"]
+    if np.any(tol > 0):
+        t = tol[:, None]
+        near = np.abs(b_lo - np.rint(b_lo)) < t
+        near |= np.abs(b_hi - np.rint(b_hi)) < t
+        near &= inside
+        for i in range(c["near_vertex_row"].shape[1]):
+            near |= rows == c["near_vertex_row"][:, i : i + 1]
+        near &= rows >= 0
+        redo = near if redo is None else redo | near
+    np.maximum(lo, 0.0, out=lo)
+    if width is not None:
+        np.minimum(hi, width - 1.0, out=hi)
+    neg = rows < 0
+    if neg.any():
+        lo[neg] = 0.0
+        hi[neg] = -1.0
+    if redo is not None and not redo.any():
+        redo = None
+    return lo, hi, redo
+
+
 def row_spans(points, rows, width: int | None = None, setup: dict | None = None):
     """Columns ``[lo, hi]`` of each polygon's pixels on given rows, skimage-exact (fast path).
 
@@ -313,35 +352,14 @@ def row_spans(points, rows, width: int | None = None, setup: dict | None = None)
     points = np.asarray(points, dtype=np.float64)
     rows = np.asarray(rows, dtype=np.float64)
     c = _convex_setup(points) if setup is None else setup
-    b_lo = _bound(c["slots"]["lo"], rows, np.maximum)  # (P, R)
-    b_hi = _bound(c["slots"]["hi"], rows, np.minimum)
-    inside = (rows >= c["ymin"][:, None]) & (rows <= c["ymax"][:, None])
-    lo = np.where(inside, np.ceil(b_lo), np.inf)
-    hi = np.where(inside, np.floor(b_hi), -np.inf)
-    redo = None if c["convex"].all() else ~c["convex"][:, None] & (rows >= 0)
-    tol = c["tol"]
-    if np.any(tol > 0):
-        t = tol[:, None]
-        near = np.abs(b_lo - np.rint(b_lo)) < t
-        near |= np.abs(b_hi - np.rint(b_hi)) < t
-        near &= inside
-        for i in range(points.shape[1]):
-            near |= rows == c["near_vertex_row"][:, i : i + 1]
-        redo = near if redo is None else redo | near
+    lo, hi, redo = _fast_spans(rows, c, width)
     regular = np.ones(points.shape[0], dtype=bool)
-    if redo is not None and redo.any():
+    if redo is not None:
         p, r = np.nonzero(redo)
-        llo, lhi, lreg = row_spans_literal(points[p], rows[p, r][:, None])
+        llo, lhi, lreg = row_spans_literal(points[p], rows[p, r][:, None], width)
         lo[p, r] = llo[:, 0]
         hi[p, r] = lhi[:, 0]
         regular[p[~lreg]] = False
-    np.maximum(lo, 0.0, out=lo)
-    if width is not None:
-        np.minimum(hi, width - 1.0, out=hi)
-    neg = rows < 0
-    if neg.any():
-        lo[neg] = 0.0
-        hi[neg] = -1.0
     return lo, hi, regular
 
 
@@ -362,23 +380,66 @@ def _row_chunks(r0, nrows):
         yield idx, np.where(j < nrows[idx, None], r0[idx, None] + j, -1.0)
 
 
-def polygon_areas(points, shape=None) -> np.ndarray:
-    """Pixel counts of ``skimage.draw.polygon``: points (..., V, 2) -> (...,) int64."""
+def _pick_counts(points, c, shape=None):
+    """Lattice points of strictly convex integer polygons by Pick's theorem, where valid.
+
+    skimage keeps exactly the closed polygon's lattice points (see :func:`row_spans`), so
+    for an integer polygon inside the image quadrant (and ``shape``) the count is
+    ``area + boundary / 2 + 1``, boundary = sum of gcd(|dx|, |dy|) over the edges.
+    Returns counts (P,) int64 and ok (P,) bool (False: count by rows instead).
+    """
+    Y = points[..., 0]
+    X = points[..., 1]
+    ok = c["convex"] & (c["tol"] == 0) & (_col_min(Y) >= 0) & (_col_min(X) >= 0)
+    if shape is not None:
+        ok &= (_col_max(Y) <= shape[0] - 1) & (_col_max(X) <= shape[1] - 1)
+    if not ok.any():
+        return np.zeros(len(points), dtype=np.int64), ok
+    Yo, Xo = Y[ok], X[ok]
+    prev = np.roll(np.arange(Y.shape[1]), 1)
+    Yp, Xp = Yo[:, prev], Xo[:, prev]
+    dY = (Yo - Yp).astype(np.int64)
+    dX = (Xo - Xp).astype(np.int64)
+    twice_area = np.abs(_col_sum(Xo * Yp - Yo * Xp))
+    boundary = _col_sum(np.gcd(np.abs(dY), np.abs(dX)))
+    out = np.zeros(len(points), dtype=np.int64)
+    out[ok] = (twice_area.astype(np.int64) + boundary) // 2 + 1
+    return out, ok
+
+
+def polygon_areas(points, shape=None, setup: dict | None = None) -> np.ndarray:
+    """Pixel counts of ``skimage.draw.polygon``: points (..., V, 2) -> (...,) int64.
+
+    ``setup``: :func:`_convex_setup` of the flattened points, if the caller has it.
+    """
     points = np.asarray(points, dtype=np.float64)
     lead = points.shape[:-2]
     flat = points.reshape((-1,) + points.shape[-2:])
-    out = np.zeros(flat.shape[0], dtype=np.int64)
     if flat.shape[0] == 0:
-        return out.reshape(lead)
+        return np.zeros(lead, dtype=np.int64)
+    if setup is None:
+        setup = _convex_setup(flat)
+    out, done = _pick_counts(flat, setup, shape)
     r0, r1, c0, c1 = bbox_rows_cols(flat, shape)
-    nrows = np.where((r1 >= r0) & (c1 >= c0), r1 - r0 + 1, 0).astype(np.int64)
+    nrows = np.where((r1 >= r0) & (c1 >= c0) & ~done, r1 - r0 + 1, 0).astype(np.int64)
     width = None if shape is None else shape[1]
-    setup = _convex_setup(flat)
+    redo_p, redo_r, redo_n = [], [], []
     for idx, rows in _row_chunks(r0, nrows):
-        lo, hi, regular = row_spans(flat[idx], rows, width, _take_setup(setup, idx))
-        out[idx] = np.maximum(hi - lo + 1, 0).sum(-1).astype(np.int64)
-        for p in idx[~regular]:
-            out[p] = _pixel_mask(flat[p], r0[p], r1[p], c0[p], c1[p]).sum()
+        lo, hi, redo = _fast_spans(rows, _take_setup(setup, idx), width)
+        run = np.maximum(hi - lo + 1, 0)
+        out[idx] = run.sum(-1).astype(np.int64)
+        if redo is not None:
+            p, r = np.nonzero(redo)
+            redo_p.append(idx[p])
+            redo_r.append(rows[p, r])
+            redo_n.append(run[p, r])
+    if redo_p:
+        # All rows the fast path cannot decide, at once, by the literal rule.
+        p, r, n = (np.concatenate(x) for x in (redo_p, redo_r, redo_n))
+        lo, hi, regular = row_spans_literal(flat[p], r[:, None], width)
+        np.add.at(out, p, (np.maximum(hi - lo + 1, 0)[:, 0] - n).astype(np.int64))
+        for q in np.unique(p[~regular]):  # rows with more than one run: pixel by pixel
+            out[q] = _pixel_mask(flat[q], r0[q], r1[q], c0[q], c1[q]).sum()
     return out.reshape(lead)
 
 
@@ -388,8 +449,11 @@ def _pixel_mask(points, r0, r1, c0, c1) -> np.ndarray:
     return point_in_polygon(points, rows[:, None], cols[None, :])
 
 
-def polygon_intersections(a, b) -> np.ndarray:
-    """Pixels in both ``polygon(a)`` and ``polygon(b)`` (no shape): a, b (P, V, 2) -> (P,) int64."""
+def polygon_intersections(a, b, setup_a=None, setup_b=None) -> np.ndarray:
+    """Pixels in both ``polygon(a)`` and ``polygon(b)`` (no shape): a, b (P, V, 2) -> (P,) int64.
+
+    ``setup_a`` / ``setup_b``: :func:`_convex_setup` of a / b, if the caller has them.
+    """
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     out = np.zeros(a.shape[0], dtype=np.int64)
@@ -402,15 +466,28 @@ def polygon_intersections(a, b) -> np.ndarray:
     c0 = np.maximum(ac0, bc0)
     c1 = np.minimum(ac1, bc1)
     nrows = np.where((r1 >= r0) & (c1 >= c0), r1 - r0 + 1, 0).astype(np.int64)
-    sa = _convex_setup(a)
-    sb = _convex_setup(b)
+    sa = _convex_setup(a) if setup_a is None else setup_a
+    sb = _convex_setup(b) if setup_b is None else setup_b
+    redo_p, redo_r, redo_n = [], [], []
     for idx, rows in _row_chunks(r0, nrows):
-        alo, ahi, areg = row_spans(a[idx], rows, None, _take_setup(sa, idx))
-        blo, bhi, breg = row_spans(b[idx], rows, None, _take_setup(sb, idx))
-        both = np.minimum(ahi, bhi) - np.maximum(alo, blo) + 1
-        out[idx] = np.maximum(both, 0).sum(-1).astype(np.int64)
-        for p in idx[~(areg & breg)]:
-            ma = _pixel_mask(a[p], r0[p], r1[p], c0[p], c1[p])
-            mb = _pixel_mask(b[p], r0[p], r1[p], c0[p], c1[p])
-            out[p] = (ma & mb).sum()
+        alo, ahi, aredo = _fast_spans(rows, _take_setup(sa, idx))
+        blo, bhi, bredo = _fast_spans(rows, _take_setup(sb, idx))
+        both = np.maximum(np.minimum(ahi, bhi) - np.maximum(alo, blo) + 1, 0)
+        out[idx] = both.sum(-1).astype(np.int64)
+        redo = aredo if bredo is None else (bredo if aredo is None else aredo | bredo)
+        if redo is not None:
+            p, r = np.nonzero(redo)
+            redo_p.append(idx[p])
+            redo_r.append(rows[p, r])
+            redo_n.append(both[p, r])
+    if redo_p:
+        p, r, n = (np.concatenate(x) for x in (redo_p, redo_r, redo_n))
+        alo, ahi, areg = row_spans_literal(a[p], r[:, None])
+        blo, bhi, breg = row_spans_literal(b[p], r[:, None])
+        both = np.maximum(np.minimum(ahi, bhi) - np.maximum(alo, blo) + 1, 0)[:, 0]
+        np.add.at(out, p, (both - n).astype(np.int64))
+        for q in np.unique(p[~(areg & breg)]):  # rows with more than one run: pixel by pixel
+            ma = _pixel_mask(a[q], r0[q], r1[q], c0[q], c1[q])
+            mb = _pixel_mask(b[q], r0[q], r1[q], c0[q], c1[q])
+            out[q] = (ma & mb).sum()
     return out
