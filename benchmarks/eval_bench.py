@@ -2,6 +2,7 @@
 
     python benchmarks/eval_bench.py            # 1000 cases, Cornell-sized run, ~30 s
     python benchmarks/eval_bench.py --quick    # 200 cases, for a smoke test
+    python benchmarks/eval_bench.py --modes    # raster vs polygon IoU on the fixtures only
 
 Cases are Cornell-like at the 224 px evaluation frame: an object with 5-13 (mean 9) ground-
 truth rectangles with integer corners (Cornell's are rounded), and one top-1 detection
@@ -21,13 +22,15 @@ import argparse
 import platform
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 from skimage.draw import polygon
 from tqdm import tqdm
 
 from hmt_jax.grasp.geometry import grasp_to_points, rect_angle
-from hmt_jax.grasp.match import match_grasps
+from hmt_jax.grasp.iou import rect_iou
+from hmt_jax.grasp.match import detection_points, match_grasps
 from hmt_jax.grasp.postprocess import detect_grasps, post_process
 
 
@@ -91,6 +94,54 @@ def loop_eval(det, gt, count, progress=False):
     return max_iou, (max_iou > 0.25).any(1)
 
 
+FIXTURES = Path(__file__).resolve().parents[1] / "tests" / "fixtures"
+
+
+def _mode_stats(label, raster, poly, nonneg):
+    """raster/poly IoU of the pairs where either is nonzero; nonneg: both rectangles at >= 0."""
+    d = poly - raster
+    a = np.abs(d)
+    print(
+        f"{label}: {d.size} pairs with IoU > 0 in either mode; |polygon - raster| > 0.01 in "
+        f"{np.mean(a > 0.01):.1%}, > 0.05 in {np.mean(a > 0.05):.1%}; median {np.median(a):.4f}, "
+        f"95th pct {np.percentile(a, 95):.4f}, max {a.max():.4f}; mean signed {d.mean():+.4f}; "
+        f"'IoU > 0.25' flips {np.count_nonzero((poly > 0.25) != (raster > 0.25))}"
+    )
+    a = a[nonneg]
+    print(
+        f"  of them {nonneg.sum()} with both rectangles at non-negative coordinates: "
+        f"> 0.01 in {np.mean(a > 0.01):.1%}, max {a.max():.4f}, flips "
+        f"{np.count_nonzero(((poly > 0.25) != (raster > 0.25))[nonneg])}"
+    )
+
+
+def compare_modes(fixtures=FIXTURES):
+    """How far the exact polygon IoU is from the reference's raster IoU on the fixtures."""
+    with np.load(fixtures / "grasp_iou_pairs.npz") as z:
+        pred, gt = z["pred"], z["gt"]
+    r, p = rect_iou(pred, gt), rect_iou(pred, gt, mode="polygon")
+    keep = (r > 0) | (p > 0)
+    nonneg = (pred.min((1, 2)) >= 0) & (gt.min((1, 2)) >= 0)
+    _mode_stats("grasp_iou_pairs", r[keep], p[keep], nonneg[keep])
+    with np.load(fixtures / "grasp_match.npz") as z:
+        det, dc, gt, gc = z["det"], z["det_count"], z["gt"], z["gt_count"]
+    pts = detection_points(det)[:, :, None]  # (N, K, 1, 4, 2)
+    r, p = rect_iou(pts, gt[:, None]), rect_iou(pts, gt[:, None], mode="polygon")
+    k, m = det.shape[1], gt.shape[1]
+    valid = (np.arange(k)[None, :, None] < dc[:, None, None]) & (
+        np.arange(m)[None, None, :] < gc[:, None, None]
+    )
+    nonneg = (pts.min((-1, -2)) >= 0) & (gt.min((-1, -2)) >= 0)[:, None]
+    keep = valid & ((r > 0) | (p > 0))
+    _mode_stats("grasp_match (all det x gt)", r[keep], p[keep], nonneg[keep])
+    s_r = match_grasps(det, dc, gt, gc)[1]
+    s_p = match_grasps(det, dc, gt, gc, mode="polygon")[1]
+    print(
+        f"  success per image: raster {s_r.mean():.3f}, polygon {s_p.mean():.3f}, "
+        f"{np.count_nonzero(s_r != s_p)} of {len(s_r)} images differ"
+    )
+
+
 def timed(fn, repeats):
     fn()  # warm-up
     ts = []
@@ -120,7 +171,11 @@ def main(argv=None):
     ap.add_argument("--loop-repeats", type=int, default=3, help="timed runs of the loop")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="200 cases, 1 loop run")
+    ap.add_argument("--modes", action="store_true", help="only compare raster/polygon IoU")
     args = ap.parse_args(argv)
+    if args.modes:
+        compare_modes()
+        return
     if args.quick:
         args.cases, args.loop_repeats = 200, 1
 

@@ -4,8 +4,10 @@ Each ground-truth rectangle paints the centre third of itself (same centre, trun
 integers like the reference's ``GraspRectangle.center``; same angle and jaw width; a third of
 the gripper opening) with ``pos = 1``, ``angle = its angle``, ``width = its full opening``;
 pixels are those of ``skimage.draw.polygon(..., shape)`` and later rectangles overwrite earlier
-ones. The network learns ``[pos, cos 2a, sin 2a, width / 150]`` (GR-ConvNet's ``grasp_data.py``
-at 183c6f6 clips the width to [0, 150] first; the background angle is 0, so its cos target is 1).
+ones. The network learns ``[pos, cos 2a, sin 2a, width / 150]``, the width clipped to [0, 150]
+first as one version of GR-ConvNet's ``grasp_data.py`` does (a later one divides by 112 at
+224 px while still evaluating x150; docs/evaluation.md). The background angle is 0, so its cos
+target is 1, as in the reference.
 """
 
 from __future__ import annotations
@@ -154,8 +156,8 @@ def draw_grasp_maps_reference(points, count, shape):
 def training_targets(points, count, shape, width_scale: float = WIDTH_SCALE) -> np.ndarray:
     """Network targets ``[pos, cos 2a, sin 2a, clip(width, 0, s) / s]``: (..., H, W, 4) float32.
 
-    points (..., M, 4, 2), count (...,), shape (H, W), s = ``width_scale`` (150 in GR-ConvNet's
-    ``grasp_data.py`` at 183c6f6; the evaluator multiplies the network's width by the same 150).
+    points (..., M, 4, 2), count (...,), shape (H, W), s = ``width_scale``: 150, the factor
+    :func:`hmt_jax.grasp.postprocess.post_process` multiplies the network's width by.
     The background has angle 0, hence cos 1 and sin 0, as in the reference.
     """
     pts = _as_sets(points)
