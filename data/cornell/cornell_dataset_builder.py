@@ -53,7 +53,7 @@ def read_object_mapping(path: Path) -> dict[int, int]:
 
 
 class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
-    """Cornell: 885 RGB-D images (640x480) of 240 objects with hand-labelled grasp rectangles."""
+    """Cornell: 885 RGB-D images (640x480) of ~240 objects with hand-labelled grasp rectangles."""
 
     VERSION = tfds.core.Version("1.0.0")
     RELEASE_NOTES = {"1.0.0": "First release."}
@@ -84,7 +84,9 @@ class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
                     "depth_valid": features.valid_feature(),
                     "grasps": tfds.features.Tensor(shape=(None, 4, 2), dtype=np.float32),
                     # The corners as written in pcdXXXXcpos.txt: x, y.
-                    "grasps_cornell": tfds.features.Tensor(shape=(None, 4, 2), dtype=np.float64),
+                    "grasps_cornell": tfds.features.Tensor(
+                        shape=(None, 4, 2), dtype=np.float64, encoding="bytes"
+                    ),
                     "negative_grasps": tfds.features.Tensor(shape=(None, 4, 2), dtype=np.float32),
                 }
             ),
@@ -117,8 +119,9 @@ class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
         else:
             pcd = files.get(f"{image_id}.txt")
             if pcd is None:
+                where = files[f"{image_id}cpos.txt"].parent
                 raise raw.DataFileError(
-                    f"{image_id}d.tiff / {image_id}.txt", "no depth: neither file found"
+                    where / f"{image_id}.txt", f"no depth: neither this nor {image_id}d.tiff found"
                 )
             d = raw.read_cornell_pcd(pcd, shape)
             self.summary.count("depth_from_point_cloud")

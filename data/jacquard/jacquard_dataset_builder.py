@@ -64,8 +64,11 @@ class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
                     "depth_valid": features.valid_feature(),
                     "mask": tfds.features.Image(shape=(None, None, 1)),
                     "grasps": tfds.features.Tensor(shape=(None, 4, 2), dtype=np.float32),
-                    # x; y; theta (degrees); opening; jaw size, as in the file.
-                    "grasps_jacquard": tfds.features.Tensor(shape=(None, 5), dtype=np.float64),
+                    # x; y; theta (degrees); opening; jaw size, as in the file. Raw bytes:
+                    # an unencoded float64 Tensor would be stored as float32.
+                    "grasps_jacquard": tfds.features.Tensor(
+                        shape=(None, 5), dtype=np.float64, encoding="bytes"
+                    ),
                 }
             ),
             metadata=tfds.core.MetadataDict(),

@@ -99,7 +99,9 @@ class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
                     "depth_valid": features.valid_feature(),
                     "seg_mask": tfds.features.Image(shape=(None, None, 1)),
                     "grasps": tfds.features.Tensor(shape=(None, 4, 2), dtype=np.float32),
-                    "grasps_ocid": tfds.features.Tensor(shape=(None, 4, 2), dtype=np.float64),
+                    "grasps_ocid": tfds.features.Tensor(
+                        shape=(None, 4, 2), dtype=np.float64, encoding="bytes"
+                    ),
                     "grasp_class": tfds.features.Tensor(shape=(None,), dtype=np.int32),
                     "data_split": tfds.features.Sequence(tfds.features.Text()),
                 }

@@ -1,7 +1,8 @@
 """synthetic_grasp: seeded procedural tabletop RGB-D grasp scenes, built with no download.
 
 Configs (the paper's real-robot tables): ``light`` (5 objects, the default), ``single``
-(1 object, Cornell-like), ``moderate`` (10) and ``heavy`` (20); 2000 scenes each at 224x224.
+(1 object, Cornell-like), ``moderate`` (10) and ``heavy`` (20); 2000 scenes each at 224x224;
+plus ``smoke``, 48 light-clutter scenes for tests and quick checks.
 The scenes come from ``hmt_jax.data.synthetic`` (see its docstring for the geometry, the
 sensor model and the grasp rule). Build::
 
@@ -79,6 +80,7 @@ class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
         _config(CONFIGS["single"], "One object per scene (Cornell-like)."),
         _config(CONFIGS["moderate"], "Moderate clutter: 10 objects per scene."),
         _config(CONFIGS["heavy"], "Heavy clutter: 20 objects per scene."),
+        _config(CONFIGS["smoke"], "48 light-clutter scenes for tests and quick checks."),
     ]
     DEFAULT_CONFIG_NAME = "light"
 

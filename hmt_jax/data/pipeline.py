@@ -8,8 +8,9 @@
     state = it.get_state()                       # JSON-serialisable; it.set_state(state) resumes
     for eval_batch in task.eval_batches(pad_to_multiple=n_devices): ...
 
-Train batches: ``image`` (B, S, S, C) float32 and ``target`` (B, S, S, 4) float32
-[pos, cos 2a, sin 2a, width / 150] (``hmt_jax.grasp.targets.training_targets``), with the
+Train batches: ``image`` (B, S, S, C) float32, ``target`` (B, S, S, 4) float32
+[pos, cos 2a, sin 2a, width / 150] (``hmt_jax.grasp.targets.training_targets``) and ``index``
+(B,) int64 record index, with the
 protocol's random rotation and zoom; ``B`` is always the full batch (the remainder of the last
 epoch is dropped). Eval batches (no augmentation): ``image``, ``gt_points`` (B, M, 4, 2)
 float32 (row, col) zero-padded to the batch's largest count rounded up to a multiple of 8,
@@ -32,6 +33,7 @@ import grain
 import numpy as np
 
 from hmt_jax.data import builders, splits, transforms
+from hmt_jax.grasp.targets import training_targets
 
 EVAL_POINTS_MULTIPLE = 8
 
@@ -65,8 +67,6 @@ class TrainTransform(grain.transforms.RandomMap):
         self.width_scale = width_scale
 
     def random_map(self, element: dict, rng: np.random.Generator) -> dict:
-        from hmt_jax.grasp.targets import training_targets
-
         p = self.protocol
         k = int(rng.choice(p.rotations))
         z = float(rng.uniform(*p.zoom))
@@ -75,6 +75,7 @@ class TrainTransform(grain.transforms.RandomMap):
         return {
             "image": transforms.network_input(rgb, depth, self.modality),
             "target": np.asarray(target, np.float32),
+            "index": np.int64(element["index"]),
         }
 
 
@@ -202,6 +203,8 @@ class GraspTask:
     num_threads: int | None = None
     split_report: dict = dataclasses.field(default_factory=dict)
     build_summary: dict = dataclasses.field(default_factory=dict)
+    # Per record, from the build: "image_id", "object_id", "groups" (see builders.GraspBuilder).
+    records: dict = dataclasses.field(default_factory=dict)
 
     @property
     def train_size(self) -> int:
@@ -281,6 +284,12 @@ def make_task(config=None, *, workdir: str | Path | None = None, **overrides) ->
     builder = builders.prepare(name, data_dir, cfg["manual_dir"], cfg["dataset_config"])
     meta = builder.info.metadata
     n = builder.info.splits[builders.DEFAULT_SPLIT].num_examples
+    missing = [k for k in ("image_id", "object_id", "groups") if k not in meta]
+    if missing:
+        raise ValueError(
+            f"{builder.data_dir} lacks the per-record metadata {missing} (built by an older "
+            "builder?): delete that folder to rebuild it"
+        )
     train, val, report = splits.split_indices(
         n,
         cfg["split"],
@@ -306,4 +315,5 @@ def make_task(config=None, *, workdir: str | Path | None = None, **overrides) ->
         num_workers=cfg["num_workers"],
         split_report=report,
         build_summary=builders.build_summary(builder),
+        records={k: list(meta[k]) for k in ("image_id", "object_id", "groups")},
     )

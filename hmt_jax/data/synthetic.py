@@ -50,6 +50,8 @@ CONFIGS = {
     "single": SceneConfig("single", 1, 2000, (60.0, 140.0), seed=0),
     "moderate": SceneConfig("moderate", 10, 2000, (32.0, 70.0), seed=2),
     "heavy": SceneConfig("heavy", 20, 2000, (24.0, 52.0), seed=3),
+    # 48 light-clutter scenes: tests and quick end-to-end checks of a pipeline.
+    "smoke": SceneConfig("smoke", 5, 48, (40.0, 90.0), seed=4),
 }
 
 

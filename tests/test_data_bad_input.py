@@ -1,0 +1,123 @@
+"""Bad raw data: a missing manual dir or file stops the build naming the path; a corrupt
+image, an unusable depth map or an annotation without a valid rectangle is skipped, counted
+and named in the build summary (and an all-bad dataset stops the build)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hmt_jax.data import build_summary, prepare, raw
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def copy_dummy(tmp_path):
+    def make(name):
+        dst = tmp_path / f"{name}_manual"
+        shutil.copytree(REPO / "data" / name / "dummy_data", dst)
+        return dst
+
+    return make
+
+
+@pytest.mark.parametrize("name", ["cornell", "jacquard", "ocid_grasp"])
+def test_missing_manual_dir_names_it(tmp_path, name):
+    missing = tmp_path / "nowhere"
+    with pytest.raises(FileNotFoundError, match=str(missing)) as err:
+        prepare(name, tmp_path / "tfds", missing)
+    assert "manual dir" in str(err.value)  # and the download instructions follow
+
+
+@pytest.mark.parametrize(
+    "name, needle",
+    [("cornell", "pcdXXXXcpos.txt"), ("jacquard", "_grasps.txt"), ("ocid_grasp", "data_split")],
+)
+def test_manual_dir_without_the_dataset_names_what_is_missing(tmp_path, name, needle):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(FileNotFoundError, match=needle):
+        prepare(name, tmp_path / "tfds", empty)
+
+
+def _skips(builder):
+    s = build_summary(builder)
+    return s, {Path(k["path"]).name: k["reason"] for k in s["skipped_examples"]}
+
+
+def test_corrupt_png_is_skipped_and_reported(tmp_path, copy_dummy):
+    manual = copy_dummy("jacquard")
+    bad = sorted(manual.rglob("*_RGB.png"))[1]
+    bad.write_bytes(bad.read_bytes()[:200])  # truncated PNG
+    summary, skipped = _skips(prepare("jacquard", tmp_path / "tfds", manual))
+    assert summary["written"] == 3 and summary["skipped"] == 1
+    assert "cannot decode" in skipped[bad.name]
+
+
+def test_corrupt_tiff_is_skipped_and_reported(tmp_path, copy_dummy):
+    manual = copy_dummy("jacquard")
+    bad = sorted(manual.rglob("*_perfect_depth.tiff"))[0]
+    bad.write_bytes(b"II*\x00" + b"\x07" * 64)  # TIFF magic, garbage after
+    summary, skipped = _skips(prepare("jacquard", tmp_path / "tfds", manual))
+    assert summary["written"] == 3 and "cannot decode" in skipped[bad.name]
+
+
+def test_all_invalid_depth_is_skipped_and_reported(tmp_path, copy_dummy):
+    import cv2
+
+    manual = copy_dummy("ocid_grasp")
+    bad = sorted(manual.rglob("depth/*.png"))[0]
+    cv2.imwrite(str(bad), np.zeros((120, 160), np.uint16))  # no reading anywhere
+    summary, skipped = _skips(prepare("ocid_grasp", tmp_path / "tfds", manual))
+    assert summary["written"] == 3 and skipped[bad.name] == "depth map has no valid pixel"
+
+
+def test_annotation_without_valid_rectangle_is_skipped_and_reported(tmp_path, copy_dummy):
+    manual = copy_dummy("cornell")
+    bad = manual / "01" / "pcd0101cpos.txt"
+    bad.write_text("nan nan\n1 2\n3 4\n5 6\n")
+    summary, skipped = _skips(prepare("cornell", tmp_path / "tfds", manual))
+    assert summary["written"] == 2 and skipped[bad.name] == "no valid grasp rectangle"
+    assert any(k["path"] == str(bad) and k["line"] == 1 for k in summary["skipped_rectangle_lines"])
+
+
+def test_malformed_annotation_lines_are_listed_with_their_line(tmp_path, copy_dummy):
+    manual = copy_dummy("jacquard")
+    f = sorted(manual.rglob("*_grasps.txt"))[0]
+    good = f.read_text().splitlines()
+    f.write_text("\n".join([good[0], "1;2;3", good[1], "a;b;c;d;e"]) + "\n")
+    builder = prepare("jacquard", tmp_path / "tfds", manual)
+    summary = build_summary(builder)
+    lines = [(Path(k["path"]).name, k["line"]) for k in summary["skipped_rectangle_lines"]]
+    assert lines == [(f.name, 2), (f.name, 4)]
+    assert len(builder.as_data_source("train")[0]["grasps"]) == 2
+
+
+def test_missing_companion_file_is_skipped_and_reported(tmp_path, copy_dummy):
+    manual = copy_dummy("cornell")
+    (manual / "01" / "pcd0100.txt").unlink()  # neither point cloud nor d.tiff for pcd0100
+    summary, skipped = _skips(prepare("cornell", tmp_path / "tfds", manual))
+    assert summary["written"] == 2
+    assert skipped["pcd0100.txt"] == "no depth: neither this nor pcd0100d.tiff found"
+
+
+def test_nothing_buildable_stops_the_build(tmp_path, copy_dummy):
+    manual = copy_dummy("jacquard")
+    for f in manual.rglob("*_RGB.png"):
+        f.write_bytes(b"not a png")
+    with pytest.raises(ValueError, match="no example could be built"):
+        prepare("jacquard", tmp_path / "tfds", manual)
+
+
+def test_readers_name_the_file(tmp_path):
+    with pytest.raises(raw.DataFileError, match="missing.png: file not found"):
+        raw.read_rgb(tmp_path / "missing.png")
+    (tmp_path / "x.tiff").write_bytes(b"garbage")
+    with pytest.raises(raw.DataFileError, match="x.tiff: cannot decode"):
+        raw.read_depth_tiff(tmp_path / "x.tiff")
+    with pytest.raises(raw.DataFileError, match="d.tiff: depth map has no valid pixel"):
+        raw.prepare_depth(np.full((4, 4), np.nan, np.float32), "d.tiff")
