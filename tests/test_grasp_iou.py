@@ -10,7 +10,9 @@ from hmt_jax.grasp.geometry import grasp_to_points
 from hmt_jax.grasp.iou import polygon_iou_exact, rect_iou, rect_iou_reference
 from hmt_jax.grasp.raster import (
     polygon_areas,
+    polygon_areas_reference,
     polygon_intersections,
+    polygon_intersections_reference,
     polygon_pixels_reference,
 )
 
@@ -90,6 +92,8 @@ def test_intersections_match_skimage_pixel_sets():
         s2 = set(zip(*skdraw.polygon(q[:, 0], q[:, 1]), strict=True))
         want.append(len(s1 & s2))
     np.testing.assert_array_equal(polygon_intersections(a, b), want)
+    np.testing.assert_array_equal(polygon_intersections_reference(a[:200], b[:200]), want[:200])
+    np.testing.assert_array_equal(polygon_areas_reference(a[:200]), polygon_areas(a[:200]))
 
 
 def test_raster_iou_matches_twin_on_hard_cases_and_broadcasts():

@@ -7,7 +7,12 @@ import pytest
 from conftest import FIXTURES
 
 from hmt_jax.grasp.geometry import grasp_to_points
-from hmt_jax.grasp.targets import draw_grasp_maps, draw_grasp_maps_reference, training_targets
+from hmt_jax.grasp.targets import (
+    draw_grasp_maps,
+    draw_grasp_maps_reference,
+    training_targets,
+    training_targets_reference,
+)
 
 
 def _fixture():
@@ -47,6 +52,9 @@ def test_draw_equals_plain_twin_on_border_crossing_rects(integer):
     for a, b in zip(fast, ref, strict=True):
         np.testing.assert_array_equal(a, b)
     assert fast[0][0].sum() == 0 and fast[0][3].sum() > 0
+    np.testing.assert_array_equal(
+        training_targets(pts, count, (40, 48)), training_targets_reference(pts, count, (40, 48))
+    )
 
 
 def test_draw_against_skimage_oracle():

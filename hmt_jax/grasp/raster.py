@@ -443,6 +443,14 @@ def polygon_areas(points, shape=None, setup: dict | None = None) -> np.ndarray:
     return out.reshape(lead)
 
 
+def polygon_areas_reference(points, shape=None, setup=None) -> np.ndarray:
+    """Plain twin of :func:`polygon_areas`: pixel by pixel, one polygon at a time."""
+    points = np.asarray(points, dtype=np.float64)
+    flat = points.reshape((-1,) + points.shape[-2:])
+    out = [len(polygon_pixels_reference(p, shape)[0]) for p in flat]
+    return np.array(out, dtype=np.int64).reshape(points.shape[:-2])
+
+
 def _pixel_mask(points, r0, r1, c0, c1) -> np.ndarray:
     rows = np.arange(r0, r1 + 1)
     cols = np.arange(c0, c1 + 1)
@@ -491,3 +499,12 @@ def polygon_intersections(a, b, setup_a=None, setup_b=None) -> np.ndarray:
             mb = _pixel_mask(b[q], r0[q], r1[q], c0[q], c1[q])
             out[q] = (ma & mb).sum()
     return out
+
+
+def polygon_intersections_reference(a, b, setup_a=None, setup_b=None) -> np.ndarray:
+    """Plain twin of :func:`polygon_intersections`: pixel sets, one pair at a time."""
+    out = []
+    for p, q in zip(np.asarray(a, np.float64), np.asarray(b, np.float64), strict=True):
+        s1 = set(zip(*polygon_pixels_reference(p), strict=True))
+        out.append(len(s1.intersection(zip(*polygon_pixels_reference(q), strict=True))))
+    return np.array(out, dtype=np.int64)

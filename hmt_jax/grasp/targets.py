@@ -174,3 +174,22 @@ def training_targets(points, count, shape, width_scale: float = WIDTH_SCALE) -> 
         ],
     )
     return np.stack(maps, axis=-1)
+
+
+def training_targets_reference(points, count, shape, width_scale: float = WIDTH_SCALE):
+    """Plain twin of :func:`training_targets`: maps drawn one rectangle at a time, then the
+    reference's per-pixel functions of them (on float64 angles, as the reference)."""
+    lead, pts, count = _prepare(points, count)
+    h, w = (int(shape[0]), int(shape[1]))
+    out = np.zeros((len(pts), h, w, 4), dtype=np.float32)
+    for i in range(len(pts)):
+        pos, ang, wid = np.zeros((h, w)), np.zeros((h, w)), np.zeros((h, w))
+        for j in range(int(count[i])):
+            compact, angle, length = _compact(pts[i, j])
+            rr, cc = polygon_pixels_reference(compact, (h, w))
+            pos[rr, cc], ang[rr, cc], wid[rr, cc] = 1.0, angle, length
+        out[i] = np.stack(
+            [pos, np.cos(2 * ang), np.sin(2 * ang), np.clip(wid, 0.0, width_scale) / width_scale],
+            axis=-1,
+        )
+    return out.reshape(lead + (h, w, 4))
