@@ -105,7 +105,12 @@ def cornell(out: Path) -> None:
                 xyz = direction * s.depth[r, c] * 1000.0  # range = |xyz|
                 lines.append(f"{xyz[0]:.1f} {xyz[1]:.1f} {xyz[2]:.1f} 0 {r * w + c}")
             Path(f"{stem}.txt").write_text("\n".join(lines) + "\n")
-    (out / "z.txt").write_text("100 0 blue mug\n101 0 blue mug\n102 1 red box\n")
+    # As the release's processedData/z.txt: 4-digit image number, object id, category; the
+    # release repeats lines.
+    (out / "processedData").mkdir()
+    (out / "processedData" / "z.txt").write_text(
+        "0100 0 mug blue\n0100 0 mug blue\n0101 0 mug blue\n0102 1 box red\n"
+    )
 
 
 def jacquard(out: Path) -> None:

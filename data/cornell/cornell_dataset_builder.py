@@ -10,9 +10,9 @@ Navier-Stokes method). Files are found by name anywhere below the manual dir, so
 original layout (``01/`` ... ``10/``) and flat re-packagings work.
 
 Object ids (for object-wise splits) come from the release's image-to-object mapping file
-``z.txt`` (one line per image: image number, object id, then the object's name), or from a
-file ``object_ids.txt`` in the same two-column form. Without either, every ``object_id`` is
--1 and an object-wise split refuses to run (image-wise splits are unaffected).
+``processedData/z.txt`` (lines: image number, object id, category), or from a file
+``object_ids.txt`` in the same form. Without either, every ``object_id`` is -1 and an
+object-wise split refuses to run (image-wise splits are unaffected).
 """
 
 from __future__ import annotations
@@ -31,9 +31,15 @@ MAPPING_FILES = ("z.txt", "object_ids.txt")
 _ID = re.compile(r"^(?:pcd)?(\d+)$")
 
 
-def read_object_mapping(path: Path) -> dict[int, int]:
-    """``z.txt`` / ``object_ids.txt`` -> {image number: object id}; raises naming the line."""
-    out = {}
+def read_object_mapping(path: Path) -> tuple[dict[int, int], int]:
+    """``z.txt`` / ``object_ids.txt`` -> ({image number: object id}, number of conflicting lines).
+
+    The release's ``processedData/z.txt`` has one or more lines per image: the 4-digit image
+    number, the object id, the object's category (then more). Repeated lines occur; as the
+    public tools that read it, the first line of an image wins, and lines that disagree with
+    it are counted. A line that does not parse raises naming file and line.
+    """
+    out, conflicts = {}, 0
     with open(path) as f:
         for lineno, line in enumerate(f, 1):
             parts = line.split()
@@ -42,14 +48,15 @@ def read_object_mapping(path: Path) -> dict[int, int]:
             m = _ID.match(parts[0])
             if len(parts) < 2 or m is None or not parts[1].lstrip("-").isdigit():
                 raise ValueError(
-                    f"{path}:{lineno}: expected '<image number> <object id> [name ...]', "
+                    f"{path}:{lineno}: expected '<image number> <object id> [category ...]', "
                     f"got {line.strip()!r}"
                 )
-            image = int(m.group(1))
-            if image in out and out[image] != int(parts[1]):
-                raise ValueError(f"{path}:{lineno}: image {image} mapped twice")
-            out[image] = int(parts[1])
-    return out
+            image, obj = int(m.group(1)), int(parts[1])
+            if image in out:
+                conflicts += out[image] != obj
+                continue
+            out[image] = obj
+    return out, conflicts
 
 
 class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
@@ -68,9 +75,10 @@ class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
         <manual_dir>/<any>/pcdXXXXd.tiff      depth, or instead:
         <manual_dir>/<any>/pcdXXXX.txt        the point cloud (depth is computed from it)
         <manual_dir>/<any>/pcdXXXXcneg.txt    negative rectangles (optional)
-        <manual_dir>/<any>/z.txt              image -> object id mapping (optional; needed
-                                              for object-wise splits; or object_ids.txt
-                                              with lines "<image number> <object id>")
+        <manual_dir>/<any>/z.txt              image -> object id mapping, in the release's
+                                              processedData.zip (optional; needed for
+                                              object-wise splits; or object_ids.txt with
+                                              lines "<image number> <object id>")
     """
 
     def _info(self) -> tfds.core.DatasetInfo:
@@ -162,8 +170,10 @@ class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
         objects: dict[int, int] = {}
         mapping = next((files[n] for n in MAPPING_FILES if n in files), None)
         if mapping is not None:
-            objects = read_object_mapping(mapping)
+            objects, conflicts = read_object_mapping(mapping)
             self.info.metadata["object_mapping"] = str(mapping.name)
+            if conflicts:
+                self.summary.count("object_mapping_conflicts", conflicts)
         else:
             self.info.metadata["object_mapping"] = None
         image_ids, object_ids = [], []

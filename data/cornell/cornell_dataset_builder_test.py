@@ -75,7 +75,7 @@ def test_read_cornell_pcd_layout(tmp_path):
 
 def test_without_mapping_object_ids_are_unknown(dummy_copy, tmp_path):
     manual = dummy_copy("cornell")
-    (manual / "z.txt").unlink()
+    (manual / "processedData" / "z.txt").unlink()
     builder = prepare("cornell", tmp_path / "tfds", manual)
     assert builder.info.metadata["object_id"] == [-1, -1, -1]
     assert build_summary(builder)["no_object_id"] == 3
@@ -83,8 +83,9 @@ def test_without_mapping_object_ids_are_unknown(dummy_copy, tmp_path):
 
 def test_mapping_file_errors_name_the_line(tmp_path):
     f = tmp_path / "z.txt"
-    f.write_text("100 4 mug\npcd0101 5\n")
-    assert read_object_mapping(f) == {100: 4, 101: 5}
+    # The release repeats lines; the first line of an image wins, disagreements are counted.
+    f.write_text("0100 4 mug\n0100 4 mug\npcd0101 5\n0101 6 cup\n")
+    assert read_object_mapping(f) == ({100: 4, 101: 5}, 1)
     f.write_text("100 4 mug\nmug 100\n")
     with pytest.raises(ValueError, match=r"z.txt:2: expected"):
         read_object_mapping(f)
