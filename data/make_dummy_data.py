@@ -9,7 +9,7 @@ OCID-Grasp 160x120 (real 640x480). The pixels and grasps come from procedural sc
 (``hmt_jax.data.synthetic``), so the rectangles sit on objects. Some files carry the quirks
 the builders must handle: a Cornell rectangle with NaN corners, a Cornell image whose depth
 comes from its point cloud and one from a ``d.tiff``, Jacquard CRLF line ends and stereo
-holes (-1), OCID zero-depth holes.
+holes (-1), OCID zero-depth holes and OCID's corner order (jaw edge first).
 """
 
 from __future__ import annotations
@@ -153,11 +153,13 @@ def ocid(out: Path) -> None:
             (d / "seg_mask_labeled_combi").mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(d / "seg_mask_labeled_combi" / name), classes[s.labels])
             (d / "Annotations").mkdir(parents=True, exist_ok=True)
-            (d / "Annotations" / f"{stem}.txt").write_text(_cornell_rects(s.points))
+            # OCID-Grasp lists the jaw edge first (opening along p1->p2): start at p3.
+            ocid_pts = s.points[:, [3, 0, 1, 2]]
+            (d / "Annotations" / f"{stem}.txt").write_text(_cornell_rects(ocid_pts))
             for obj in np.unique(s.grasp_object):
                 cdir = d / "Annotations_per_class" / stem / str(int(classes[obj + 1]))
                 cdir.mkdir(parents=True, exist_ok=True)
-                rects = s.points[s.grasp_object == obj]
+                rects = ocid_pts[s.grasp_object == obj]
                 with open(cdir / f"{stem}.txt", "a") as f:
                     f.write(_cornell_rects(rects))
             split["training_0" if k == 0 or si == 0 else "validation_0"].append(f"{seq},{name}")

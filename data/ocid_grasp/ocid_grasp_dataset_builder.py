@@ -4,7 +4,8 @@ The examples are the images listed in ``data_split/*.txt`` (lines ``<sequence>,<
 their union is the released selection). For each: ``<sequence>/rgb/<file>``, the 16-bit
 depth ``<sequence>/depth/<file>`` in millimetres (stored in metres; zero readings inpainted
 and flagged in ``depth_valid``), the rectangles of ``<sequence>/Annotations/<stem>.txt``
-(Cornell-style, read by ``hmt_jax.grasp.io.read_ocid_grasps``), each rectangle's object class
+(4-line ``x y`` blocks read by ``hmt_jax.grasp.io.read_ocid_grasps``, corners then put in
+GR-ConvNet's order, see :func:`ocid_to_gr_order`), each rectangle's object class
 from ``Annotations_per_class/<stem>/<class id>/<stem>.txt`` (-1 where a rectangle appears in
 no per-class file; counted), and the class-labelled mask ``seg_mask_labeled_combi/<file>``.
 Which split files list an image is kept in ``data_split``.
@@ -61,6 +62,18 @@ CLASS_NAMES = (
     "toothpaste",
     "unknown",
 )
+
+
+def ocid_to_gr_order(points: np.ndarray) -> np.ndarray:
+    """(M, 4, 2) corners in OCID-Grasp's order -> GR-ConvNet's (p0->p1 the gripper opening).
+
+    OCID-Grasp writes the rectangle's jaw first: its opening runs along p1->p2, as both the
+    dataset authors' loader (grasp_det_seg_cnn: opening |p2 - p1|, angle of p0->p1 minus
+    90 degrees) and other public OCID loaders read it, while Cornell files and
+    ``hmt_jax.grasp`` put the opening on p0->p1. Starting the corners at p1 turns one into
+    the other without moving the rectangle.
+    """
+    return np.roll(points, -1, axis=-2)
 
 
 def _key(native_rect: np.ndarray) -> tuple:
@@ -179,7 +192,7 @@ class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
             "depth": depth,
             "depth_valid": valid,
             "seg_mask": raw.encode_png(mask),
-            "grasps": g.points.astype(np.float32),
+            "grasps": ocid_to_gr_order(g.points).astype(np.float32),
             "grasps_ocid": g.native,
             "grasp_class": grasp_class,
             "data_split": splits,

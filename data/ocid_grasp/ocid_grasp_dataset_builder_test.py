@@ -39,6 +39,13 @@ def test_dummy_data(tmp_path):
         assert meta["groups"][i] == meta["sequences"].index(seq)
         g = read_ocid_grasps(DUMMY / seq / "Annotations" / f"{stem}.txt")
         np.testing.assert_array_equal(ex["grasps_ocid"], g.native)
+        # Corners re-ordered so that p0->p1 is the opening: the jaw edges (p1-p2, p3-p0)
+        # then sit on the table beside the object, not across it.
+        np.testing.assert_array_equal(ex["grasps"], np.roll(g.points, -1, axis=1))
+        seg0 = ex["seg_mask"][..., 0]
+        for a, b in ((1, 2), (3, 0)):
+            mid = np.round((ex["grasps"][:, a] + ex["grasps"][:, b]) / 2).astype(int)
+            assert (seg0[mid[:, 0], mid[:, 1]] == 0).all()
         # Depth: 16-bit millimetres -> metres; zero readings flagged and inpainted.
         mm = cv2.imread(str(DUMMY / seq / "depth" / name), cv2.IMREAD_UNCHANGED)
         np.testing.assert_array_equal(ex["depth_valid"], mm > 0)
