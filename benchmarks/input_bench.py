@@ -151,6 +151,18 @@ def pipeline_rows(args) -> list[tuple[str, str, float, float | None]]:
     return rows
 
 
+def build_time(config: str) -> float:
+    """Wall seconds to build synthetic_grasp/<config> into a fresh temporary data dir."""
+    import tempfile
+
+    from hmt_jax.data import prepare
+
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        prepare("synthetic_grasp", d, config=config)
+        return time.perf_counter() - t0
+
+
 def model_rows(args) -> list[tuple[str, float]]:
     try:
         import jax
@@ -233,6 +245,7 @@ def main(argv=None) -> int:
         "--presets", default="small", help="HMT presets to time, comma separated ('' none)"
     )
     p.add_argument("--model-steps", type=int, default=3)
+    p.add_argument("--time-build", default="", help="also time building this synthetic config")
     args = p.parse_args(argv)
     args.datasets = args.datasets.split(",")
     args.presets = [s for s in args.presets.split(",") if s]
@@ -241,6 +254,10 @@ def main(argv=None) -> int:
         f"batch {args.batch_size}, {args.batches} batches x {args.repeats} repeats, in-process "
         "grain pipeline (4 reader threads)"
     )
+    built = None
+    if args.time_build:
+        built = build_time(args.time_build)
+        print(f"  build synthetic_grasp/{args.time_build}: {built:.1f} s", flush=True)
     rows = pipeline_rows(args)
     models = model_rows(args) if args.presets else []
     print(
@@ -250,6 +267,11 @@ def main(argv=None) -> int:
     print("| --- | --- | --- |" + (" --- |" if args.workers else ""))
     for name, size, rate, mp in rows:
         print(f"| {name} | {size} | {rate:.0f} |" + (f" {mp:.0f} |" if args.workers else ""))
+    if built is not None:
+        from hmt_jax.data.synthetic import CONFIGS
+
+        n = CONFIGS[args.time_build].num_images
+        print(f"\nbuild synthetic_grasp/{args.time_build} ({n} scenes): {built:.1f} s")
     for preset, rate in models:
         slowest = min(r for _, _, r, _ in rows) if rows else float("nan")
         print(
