@@ -33,6 +33,8 @@ DATASET_DEFAULTS: dict[str, dict[str, Any]] = {
     "synthetic_grasp": dict(lr=1e-3, batch_size=8, epochs=6, folds=1, val_fraction=0.1),
 }
 
+# The HMT presets' input sizes (hmt_jax.models.hmt.HMTConfig.preset); baselines take any.
+PRESET_IMAGE_SIZE = {"paper": 224, "small": 224, "tiny": 64}
 MODALITIES = ("rgbd", "rgb", "d")
 MODALITY_CHANNELS = {"rgbd": 4, "rgb": 3, "d": 1}
 SPLITS = ("image", "object")
@@ -52,7 +54,7 @@ class Config:
     folds: int = 1  # >1: k-fold cross-validation.
     fold: int | None = None  # with folds > 1: one fold only; None runs every fold.
     val_fraction: float = 0.1  # with folds == 1.
-    image_size: int = 224
+    image_size: int | None = None  # network input side; None: the preset's (tiny 64, else 224)
     num_workers: int = 0  # grain worker processes (0: in the main process).
     # Model.
     model: str = "hmt"
@@ -75,6 +77,9 @@ class Config:
     keep_checkpoints: int = 3
 
     def __post_init__(self):
+        if self.image_size is None:
+            object.__setattr__(self, "image_size", PRESET_IMAGE_SIZE.get(self.preset, 224))
+
         def bad(field, value, allowed):
             raise ValueError(f"--{field.replace('_', '-')} {value!r}: choose from {allowed}")
 
@@ -91,7 +96,9 @@ class Config:
         if self.folds < 1:
             raise ValueError(f"--folds {self.folds}: must be >= 1")
         if self.fold is not None and not 0 <= self.fold < self.folds:
-            raise ValueError(f"--fold {self.fold}: must be in [0, {self.folds}) for --folds {self.folds}")
+            raise ValueError(
+                f"--fold {self.fold}: must be in [0, {self.folds}) for --folds {self.folds}"
+            )
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"--val-fraction {self.val_fraction}: must be in (0, 1)")
         for name in ("epochs", "batch_size", "eval_batch_size", "num_grasps"):

@@ -1,0 +1,65 @@
+"""Evaluate trained checkpoints with the rectangle metric (top-1, 30 degrees, IoU > 0.25).
+
+    python evaluate.py --workdir runs/synthetic_grasp --figures 8
+    python evaluate.py --checkpoint runs/cornell/fold_0/best --iou-mode polygon
+
+Prints accuracy per fold and overall with counts, the median forward latency per image on
+the device used, and writes ``eval_report.json`` and N PNG figures (grasps on the RGB image
+beside the quality, angle and width maps). The logic is ``hmt_jax.evaluate_lib.evaluate``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from hmt_jax.config import DATASET_DEFAULTS, IOU_MODES, SPLITS
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--workdir", help="a run folder written by train.py")
+    src.add_argument("--checkpoint", help="one checkpoint folder (e.g. RUN/best)")
+    p.add_argument("--dataset", choices=tuple(DATASET_DEFAULTS), help="evaluate on another dataset")
+    p.add_argument("--dataset-config")
+    p.add_argument("--manual-dir")
+    p.add_argument("--data-dir")
+    p.add_argument("--split", choices=SPLITS)
+    p.add_argument("--num-grasps", type=int, help="top-k grasps per image (default 1)")
+    p.add_argument("--iou-mode", choices=IOU_MODES)
+    p.add_argument("--figures", type=int, default=0, help="write N PNG figures")
+    p.add_argument("--out", help="output folder (default: <workdir>/eval)")
+    args = p.parse_args(argv)
+
+    from hmt_jax.evaluate_lib import evaluate
+
+    overrides = {
+        "dataset": args.dataset,
+        "dataset_config": args.dataset_config,
+        "manual_dir": args.manual_dir,
+        "data_dir": args.data_dir,
+        "split": args.split,
+        "num_grasps": args.num_grasps,
+        "iou_mode": args.iou_mode,
+    }
+    report = evaluate(
+        args.workdir or args.checkpoint, overrides=overrides, figures=args.figures, out_dir=args.out
+    )
+    for f in report["per_fold"]:
+        name = "all" if f["fold"] is None else f"fold {f['fold']}"
+        print(f"{name:>8}: {100 * f['accuracy']:.2f}%  ({f['correct']}/{f['count']})")
+    print(
+        f"overall: {100 * report['accuracy_mean']:.2f}% +- {100 * report['accuracy_std']:.2f} "
+        f"over {report['folds']} fold(s); pooled {100 * report['pooled_accuracy']:.2f}% "
+        f"({report['correct']}/{report['count']})"
+    )
+    lat = report["latency"]
+    print(f"latency: {lat['median_ms']:.1f} ms per image (median, batch 1) on {lat['device']}")
+    if report["figures"]:
+        print(f"figures: {len(report['figures'])} PNG in {report['figures'][0].rsplit('/', 1)[0]}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

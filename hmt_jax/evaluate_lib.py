@@ -1,0 +1,174 @@
+"""Evaluate trained checkpoints: grasp accuracy per fold and overall, latency, figures.
+
+``evaluate(workdir_or_checkpoint, ...)`` is what ``evaluate.py`` calls. A run folder written
+by ``train.py`` holds ``config.json`` and either ``best/`` or ``fold_k/best/`` per fold; each
+fold's best checkpoint is scored on that fold's validation split (rebuilt from the same seed,
+so it is exactly the split it was selected on), and folds aggregate to mean and spread.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+from flax import nnx
+from tqdm.auto import tqdm
+
+from hmt_jax.config import Config
+from hmt_jax.evaluation import aggregate_folds, evaluate_batches, maps_from_prediction
+from hmt_jax.figures import grasp_figure, save_png
+from hmt_jax.grasp.geometry import grasp_to_points
+
+
+def load_model(checkpoint: str | Path, config: Config | None = None):
+    """-> (model in eval mode, config) from a checkpoint dir (a manager dir or a step dir)."""
+    from hmt_jax.train_lib import build_model, build_optimizer
+
+    checkpoint = Path(checkpoint).absolute()
+    if (checkpoint / "meta").is_dir() or (checkpoint / "state").is_dir():
+        manager_dir, step = checkpoint.parent, int(checkpoint.name)
+    else:
+        manager_dir, step = checkpoint, None
+    manager = ocp.CheckpointManager(manager_dir)
+    step = manager.latest_step() if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"{checkpoint}: no checkpoint found (expected a step folder)")
+    meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+    saved = Config(**meta["config"])
+    config = (
+        saved
+        if config is None
+        else config.replace(
+            model=saved.model,
+            preset=saved.preset,
+            modality=saved.modality,
+            image_size=saved.image_size,
+        )
+    )
+    model = build_model(config, rngs=nnx.Rngs(0))
+    optimizer = build_optimizer(model, config)
+    graphdef, state = nnx.split((model, optimizer))
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
+    restored = manager.restore(
+        step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
+    )["state"]
+    model, _ = nnx.merge(graphdef, restored)
+    model.eval()
+    return model, config
+
+
+def measure_latency(model, config: Config, repeats: int = 20, warmup: int = 3) -> dict:
+    """Median forward time of one image (batch 1) after warm-up, on the default device."""
+    fwd = nnx.jit(lambda m, x: m(x))
+    x = jax.numpy.zeros((1, config.image_size, config.image_size, config.in_channels))
+    for _ in range(warmup):
+        jax.block_until_ready(fwd(model, x))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fwd(model, x))
+        times.append(time.perf_counter() - t0)
+    dev = jax.devices()[0]
+    return {
+        "median_ms": 1e3 * float(np.median(times)),
+        "device": f"{dev.platform}:{dev.device_kind}",
+        "repeats": repeats,
+    }
+
+
+def _figures(model, config, data, n: int, out_dir: Path) -> list[str]:
+    paths = []
+    fwd = nnx.jit(lambda m, x: m(x))
+    for batch in data.eval_batches(pad_to_multiple=1):
+        pred = np.asarray(fwd(model, batch["image"]))
+        q, angle, width = maps_from_prediction(pred)
+        from hmt_jax.grasp.postprocess import detect_grasps
+
+        det = detect_grasps(q, angle, width, num_peaks=config.num_grasps)
+        for i in range(len(pred)):
+            if len(paths) >= n:
+                return paths
+            d = det[i][~np.isnan(det[i, :, 0])]
+            pts = (
+                grasp_to_points(d[:, :2], d[:, 2], d[:, 3], d[:, 4])
+                if len(d)
+                else np.zeros((0, 4, 2))
+            )
+            gt = batch["gt_points"][i][: int(batch["gt_count"][i])]
+            fig = grasp_figure(
+                batch["rgb"][i],
+                q[i],
+                angle[i],
+                width[i],
+                pts,
+                gt,
+                title=f"#{int(batch['index'][i])}",
+            )
+            paths.append(str(save_png(out_dir / f"grasp_{len(paths):03d}.png", fig)))
+    return paths
+
+
+def _fold_checkpoints(path: Path) -> list[tuple[int | None, Path]]:
+    """A run folder -> [(fold, best checkpoint dir)], a checkpoint dir -> [(None, dir)]."""
+    folds = sorted(path.glob("fold_*/best"), key=lambda p: int(p.parent.name.split("_")[1]))
+    if folds:
+        return [(int(p.parent.name.split("_")[1]), p) for p in folds]
+    if (path / "best").is_dir():
+        return [(None, path / "best")]
+    return [(None, path)]
+
+
+def evaluate(
+    path: str | Path,
+    *,
+    overrides: dict | None = None,
+    figures: int = 0,
+    out_dir: str | Path | None = None,
+) -> dict:
+    """Scores every fold's best checkpoint under ``path``; writes eval_report.json + figures."""
+    from hmt_jax.data import make_task
+
+    path = Path(path)
+    overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
+    out_dir = Path(out_dir) if out_dir else (path if path.is_dir() else path.parent) / "eval"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    per_fold, latency, fig_paths = [], None, []
+    for fold, ckpt in _fold_checkpoints(path):
+        model, saved = load_model(ckpt)
+        config = saved.replace(**overrides)
+        if fold is not None:
+            config = config.replace(fold=fold)
+        data = make_task(config, workdir=path if path.is_dir() else path.parent)
+        fwd = nnx.jit(lambda m, x: m(x))
+        with tqdm(total=data.val_size, desc=f"evaluate fold {fold}", unit="img") as bar:
+            result = evaluate_batches(
+                lambda x, fwd=fwd, model=model: fwd(model, x),
+                data.eval_batches(pad_to_multiple=1),
+                num_grasps=config.num_grasps,
+                iou_mode=config.iou_mode,
+                iou_threshold=config.iou_threshold,
+                progress=bar,
+            )
+        per_fold.append({"fold": fold, "checkpoint": str(ckpt), **result.summary()})
+        if latency is None:
+            latency = measure_latency(model, config)
+        if figures and not fig_paths:
+            fig_paths = _figures(model, config, data, figures, out_dir)
+    report = {
+        "per_fold": per_fold,
+        **aggregate_folds(per_fold),
+        "latency": latency,
+        "figures": fig_paths,
+        "protocol": {
+            "num_grasps": config.num_grasps,
+            "iou_mode": config.iou_mode,
+            "iou_threshold": config.iou_threshold,
+            "angle_threshold_deg": 30,
+        },
+    }
+    (out_dir / "eval_report.json").write_text(json.dumps(report, indent=2))
+    return report

@@ -1,0 +1,134 @@
+"""Grasp-detection evaluation of a model over evaluation batches (the rectangle metric).
+
+A prediction is correct when one of its top-k grasps (k = 1 by the protocol) has an angle
+within 30 degrees of some ground-truth rectangle and a Jaccard index above 0.25 with it,
+scored by ``hmt_jax.grasp`` exactly as GR-ConvNet's ``calculate_iou_match`` does
+(see docs/evaluation.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Iterable
+
+import jax
+import numpy as np
+
+from hmt_jax.grasp.match import match_grasps
+from hmt_jax.grasp.postprocess import detect_grasps, post_process
+
+
+@dataclasses.dataclass
+class EvalResult:
+    success: np.ndarray  # (N,) bool per image
+    max_iou: np.ndarray  # (N, k) best IoU of each predicted grasp
+    grasps: np.ndarray  # (N, k, 5) [row, col, angle, length, width], NaN-padded
+    index: np.ndarray  # (N,) dataset index of each image
+    latency_ms: float | None = None  # median forward time per batch / batch size
+
+    @property
+    def accuracy(self) -> float:
+        return float(np.mean(self.success)) if self.success.size else float("nan")
+
+    @property
+    def count(self) -> int:
+        return int(self.success.size)
+
+    def summary(self) -> dict:
+        return {
+            "accuracy": self.accuracy,
+            "correct": int(np.sum(self.success)),
+            "count": self.count,
+            "latency_ms_per_image": self.latency_ms,
+        }
+
+
+def maps_from_prediction(pred: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """pred: (B, H, W, 4) network output [pos, cos, sin, width] -> smoothed q, angle, width."""
+    raw = np.moveaxis(np.asarray(pred, np.float32), -1, 1)  # (B, 4, H, W)
+    return post_process(raw)
+
+
+def score_predictions(
+    pred: np.ndarray,
+    gt_points: np.ndarray,
+    gt_count: np.ndarray,
+    *,
+    num_grasps: int = 1,
+    iou_mode: str = "raster",
+    iou_threshold: float = 0.25,
+):
+    """pred (B, H, W, 4), gt_points (B, M, 4, 2), gt_count (B,) -> (success, max_iou, grasps)."""
+    q, angle, width = maps_from_prediction(pred)
+    grasps = detect_grasps(q, angle, width, num_peaks=num_grasps)  # (B, k, 5)
+    det_count = np.sum(~np.isnan(grasps[..., 0]), axis=-1)
+    max_iou, success = match_grasps(
+        grasps, det_count, gt_points, gt_count, threshold=iou_threshold, mode=iou_mode
+    )
+    return success, max_iou, grasps
+
+
+def evaluate_batches(
+    predict_fn: Callable[[np.ndarray], jax.Array],
+    batches: Iterable[dict],
+    *,
+    num_grasps: int = 1,
+    iou_mode: str = "raster",
+    iou_threshold: float = 0.25,
+    progress=None,
+) -> EvalResult:
+    """Runs ``predict_fn`` (image batch -> (B, H, W, 4)) over eval batches and scores them.
+
+    Batches carry ``image``, ``gt_points``, ``gt_count``, ``index`` and optionally ``valid``
+    (False on padding rows added to fill the last batch; those rows are not scored).
+    """
+    succ, ious, grasps, index, times = [], [], [], [], []
+    for batch in batches:
+        t0 = time.perf_counter()
+        pred = jax.block_until_ready(predict_fn(batch["image"]))
+        times.append((time.perf_counter() - t0) / len(batch["image"]))
+        pred = np.asarray(pred)
+        valid = np.asarray(batch.get("valid", np.ones(len(pred), bool)))
+        s, m, g = score_predictions(
+            pred[valid],
+            np.asarray(batch["gt_points"])[valid],
+            np.asarray(batch["gt_count"])[valid],
+            num_grasps=num_grasps,
+            iou_mode=iou_mode,
+            iou_threshold=iou_threshold,
+        )
+        succ.append(s)
+        ious.append(m)
+        grasps.append(g)
+        index.append(np.asarray(batch["index"])[valid])
+        if progress is not None:
+            progress.update(int(valid.sum()))
+    if not succ:
+        raise ValueError("evaluation got no batches: the evaluation split is empty")
+    # The first batch includes compilation; the median over the rest is the steady state.
+    steady = times[1:] if len(times) > 1 else times
+    return EvalResult(
+        success=np.concatenate(succ),
+        max_iou=np.concatenate(ious),
+        grasps=np.concatenate(grasps),
+        index=np.concatenate(index),
+        latency_ms=1e3 * float(np.median(steady)),
+    )
+
+
+def aggregate_folds(fold_summaries: list[dict]) -> dict:
+    """Mean and spread of per-fold accuracy, and the pooled accuracy over all images."""
+    accs = np.array([f["accuracy"] for f in fold_summaries], np.float64)
+    correct = sum(f["correct"] for f in fold_summaries)
+    count = sum(f["count"] for f in fold_summaries)
+    return {
+        "folds": len(fold_summaries),
+        "accuracy_mean": float(accs.mean()),
+        "accuracy_std": float(accs.std(ddof=1)) if len(accs) > 1 else 0.0,
+        "accuracy_min": float(accs.min()),
+        "accuracy_max": float(accs.max()),
+        "pooled_accuracy": correct / count if count else float("nan"),
+        "correct": int(correct),
+        "count": int(count),
+    }

@@ -1,0 +1,160 @@
+"""Export a trained model as a self-contained ``jax.export`` artifact.
+
+    python -m hmt_jax.export --checkpoint runs/synthetic_grasp/best --out model.hmt
+
+The ``.hmt`` file is a zip of ``meta.json`` (input size, modality, channel order,
+normalisation, top-k) and ``model.jaxexport``: the serialized StableHLO of
+
+    image (B, S, S, C) float32, already normalised
+      -> {"q", "angle", "width": (B, S, S) smoothed maps, "grasps": (B, k, 5) NaN-padded,
+          "corners": (B, k, 4, 2)}
+
+with the weights baked in as constants. Loading it needs only ``jax`` and ``numpy``
+(``load_exported`` below uses nothing from hmt_jax's model code), so it runs on a robot
+without this package's network definitions. The batch dimension is symbolic.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import zipfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+FORMAT_VERSION = 1
+
+
+def normalisation_info(modality: str) -> dict:
+    """How to build the network input, for users of an export without hmt_jax."""
+    return {
+        "channels": {"rgbd": ["depth", "R", "G", "B"], "rgb": ["R", "G", "B"], "d": ["depth"]}[
+            modality
+        ],
+        "depth": "metres; minus its mean over the image, clipped to [-1, 1]",
+        "rgb": "uint8 / 255, minus its mean over all pixels and channels",
+        "crop": "centred square crop of side min(H, W), resized to image_size",
+    }
+
+
+def inference_fn(model, num_grasps: int = 1):
+    """model (eval mode) -> pure function image -> dict of maps and grasps (see module doc)."""
+    from flax import nnx
+
+    from hmt_jax import grasp_jax
+
+    graphdef, state = nnx.split(model)
+
+    def infer(image):
+        m = nnx.merge(graphdef, state)
+        pred = m(image)  # (B, S, S, 4)
+        q, angle, width = grasp_jax.post_process(pred)
+        grasps = grasp_jax.detect_grasps(q, angle, width, num_peaks=num_grasps)
+        return {
+            "q": q,
+            "angle": angle,
+            "width": width,
+            "grasps": grasps,
+            "corners": grasp_jax.grasp_corners(grasps),
+        }
+
+    return infer
+
+
+def export_model(
+    model, config, out: str | Path, num_grasps: int = 1, platforms=("cpu", "cuda")
+) -> Path:
+    """Serializes ``inference_fn(model)`` for ``platforms`` into the ``.hmt`` file ``out``."""
+    model.eval()
+    fn = jax.jit(inference_fn(model, num_grasps))
+    (b,) = jax.export.symbolic_shape("b")
+    spec = jax.ShapeDtypeStruct(
+        (b, config.image_size, config.image_size, config.in_channels), jnp.float32
+    )
+    exported = jax.export.export(fn, platforms=platforms)(spec)
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "image_size": config.image_size,
+        "in_channels": config.in_channels,
+        "modality": config.modality,
+        "num_grasps": num_grasps,
+        "model": config.model,
+        "preset": config.preset,
+        "platforms": list(platforms),
+        "normalisation": normalisation_info(config.modality),
+        "outputs": {
+            "q": "(B,S,S)",
+            "angle": "(B,S,S) rad",
+            "width": "(B,S,S) px",
+            "grasps": "(B,k,5) row,col,angle,length,width",
+            "corners": "(B,k,4,2)",
+        },
+    }
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("meta.json", json.dumps(meta, indent=2))
+        z.writestr("model.jaxexport", bytes(exported.serialize()))
+    return out
+
+
+def load_exported(path: str | Path):
+    """-> (call, meta): ``call(image (B, S, S, C) float32)`` returns the output dict.
+
+    Uses only jax, numpy and the standard library.
+    """
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as z:
+            meta = json.loads(z.read("meta.json"))
+            blob = z.read("model.jaxexport")
+    except (zipfile.BadZipFile, KeyError, FileNotFoundError) as e:
+        raise ValueError(f"{path}: not an hmt export ({e})") from None
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"{path}: export format {meta.get('format_version')} is not {FORMAT_VERSION}"
+        )
+    exported = jax.export.deserialize(bytearray(blob))
+
+    def call(image):
+        image = np.asarray(image, np.float32)
+        want = (meta["image_size"], meta["image_size"], meta["in_channels"])
+        if image.ndim != 4 or image.shape[1:] != want:
+            raise ValueError(
+                f"image must be (B, {want[0]}, {want[1]}, {want[2]}), got {image.shape}"
+            )
+        return {k: np.asarray(v) for k, v in exported.call(image).items()}
+
+    return call, meta
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--checkpoint", required=True, help="checkpoint folder, e.g. RUN/best")
+    p.add_argument("--out", required=True, help="output .hmt file")
+    p.add_argument("--num-grasps", type=int, default=1)
+    p.add_argument("--platforms", default="cpu,cuda", help="comma-separated lowering targets")
+    args = p.parse_args(argv)
+    from hmt_jax.evaluate_lib import load_model
+
+    model, config = load_model(args.checkpoint)
+    out = export_model(
+        model, config, args.out, args.num_grasps, platforms=tuple(args.platforms.split(","))
+    )
+    size = out.stat().st_size / 2**20
+    print(
+        f"wrote {out} ({size:.1f} MiB): {config.model}/{config.preset}, "
+        f"{config.image_size}px x {config.in_channels}ch ({config.modality})"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+__all__ = ["export_model", "inference_fn", "load_exported"]

@@ -1,0 +1,203 @@
+"""Grasp prediction for a robot: images of any size in, grasps in pixels and metres out.
+
+    from hmt_jax.predict import GraspPredictor, CameraModel
+    predictor = GraspPredictor.from_export("model.hmt")       # or .from_checkpoint("RUN/best")
+    grasps = predictor.predict(rgb=rgb, depth=depth)            # pixels of the input image
+    cam = CameraModel(fx=615.0, fy=615.0, cx=320.0, cy=240.0, cam_to_base=T)  # T: (4, 4)
+    g = predictor.to_robot(grasps, depth, cam)[0]               # best grasp, robot frame
+    g.position, g.yaw, g.opening_m
+
+``predict`` takes the centred square crop of the image (side min(H, W)), resizes it to the
+network's input size, runs the network and the reference post-processing, and maps the
+grasps back to the input image's pixels. Grasp synthesis (the paper's Sec. III-C): the best
+pixel and the depth there (median over a small neighbourhood, ignoring invalid depth) give a
+3D point through the camera intrinsics; a 4x4 camera-to-base transform takes it, and the
+gripper's in-plane direction, to the robot frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraModel:
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    cam_to_base: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(4))
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+
+
+@dataclasses.dataclass
+class PixelGrasps:
+    """k grasps in the input image's pixels, best first."""
+
+    center: np.ndarray  # (k, 2) (row, col)
+    angle: np.ndarray  # (k,) rad, anti-clockwise from the image's horizontal
+    length: np.ndarray  # (k,) gripper opening, px
+    width: np.ndarray  # (k,) jaw size, px
+    quality: np.ndarray  # (k,)
+    corners: np.ndarray  # (k, 4, 2) (row, col)
+    maps: dict  # "q", "angle", "width": (S, S) at network resolution (over the crop)
+
+    def __len__(self) -> int:
+        return len(self.quality)
+
+
+@dataclasses.dataclass
+class RobotGrasp:
+    position: np.ndarray  # (3,) metres, robot base frame
+    yaw: float  # rad, rotation about the base z axis of the gripper's closing direction
+    opening_m: float  # gripper opening, metres
+    quality: float
+    depth_m: float  # camera-frame depth used
+    pixel: tuple[float, float]  # (row, col) in the input image
+
+
+def _square_crop(h: int, w: int) -> tuple[int, int, int]:
+    s = min(h, w)
+    return (h - s) // 2, (w - s) // 2, s
+
+
+def _valid_depth(depth: np.ndarray) -> np.ndarray:
+    return np.isfinite(depth) & (depth > 0)
+
+
+class GraspPredictor:
+    def __init__(self, infer, meta: dict):
+        self._infer = infer  # image (B, S, S, C) normalised -> output dict
+        self.meta = meta
+        self.size = int(meta["image_size"])
+        self.modality = meta["modality"]
+
+    @classmethod
+    def from_export(cls, path: str | Path) -> GraspPredictor:
+        from hmt_jax.export import load_exported
+
+        call, meta = load_exported(path)
+        return cls(call, meta)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, num_grasps: int = 1) -> GraspPredictor:
+        import jax
+
+        from hmt_jax.evaluate_lib import load_model
+        from hmt_jax.export import inference_fn, normalisation_info
+
+        model, config = load_model(path)
+        fn = jax.jit(inference_fn(model, num_grasps))
+        meta = {
+            "image_size": config.image_size,
+            "in_channels": config.in_channels,
+            "modality": config.modality,
+            "num_grasps": num_grasps,
+            "normalisation": normalisation_info(config.modality),
+        }
+        return cls(lambda x: {k: np.asarray(v) for k, v in fn(x).items()}, meta)
+
+    # ------------------------------------------------------------------ pixels
+
+    def preprocess(self, rgb=None, depth=None):
+        """-> (network input (1, S, S, C), (r0, c0, side)) from the full-size images."""
+        from hmt_jax.data.transforms import network_input
+
+        ref = rgb if rgb is not None else depth
+        if ref is None:
+            raise ValueError("predict needs rgb and/or depth")
+        needs = {"rgbd": ("rgb", "depth"), "rgb": ("rgb",), "d": ("depth",)}[self.modality]
+        given = {"rgb": rgb, "depth": depth}
+        missing = [n for n in needs if given[n] is None]
+        if missing:
+            raise ValueError(f"this model takes {self.modality!r} input: pass {missing}")
+        h, w = np.shape(ref)[:2]
+        for name in needs:
+            if np.shape(given[name])[:2] != (h, w):
+                raise ValueError(f"{name} is {np.shape(given[name])[:2]}, expected {(h, w)}")
+        r0, c0, s = _square_crop(h, w)
+        S = self.size
+        rgb_s = depth_s = None
+        if rgb is not None and "rgb" in needs:
+            rgb_c = np.asarray(rgb)[r0 : r0 + s, c0 : c0 + s]
+            rgb_s = cv2.resize(
+                rgb_c, (S, S), interpolation=cv2.INTER_AREA if s > S else cv2.INTER_LINEAR
+            )
+        if depth is not None and "depth" in needs:
+            d = np.asarray(depth, np.float32)[r0 : r0 + s, c0 : c0 + s]
+            valid = _valid_depth(d)
+            if not valid.any():
+                raise ValueError("depth has no valid pixel (all NaN, zero or negative)")
+            # Holes get the median depth: the network never saw NaN, and the median keeps the
+            # normalisation (depth minus its mean) from being dragged by the fill value.
+            d = np.where(valid, d, np.median(d[valid])).astype(np.float32)
+            depth_s = cv2.resize(d, (S, S), interpolation=cv2.INTER_NEAREST)
+        x = network_input(rgb_s, depth_s, self.modality)  # (S, S, C)
+        return x[None].astype(np.float32), (r0, c0, s)
+
+    def predict(self, rgb=None, depth=None) -> PixelGrasps:
+        """rgb (H, W, 3) uint8 and/or depth (H, W) metres -> grasps in the input's pixels."""
+        x, (r0, c0, s) = self.preprocess(rgb, depth)
+        out = self._infer(x)
+        g = out["grasps"][0]  # (k, 5) at network resolution
+        keep = ~np.isnan(g[:, 0])
+        g = g[keep]
+        scale = s / self.size
+        rows = np.clip(g[:, 0].astype(int), 0, self.size - 1)
+        cols = np.clip(g[:, 1].astype(int), 0, self.size - 1)
+        center = g[:, :2] * scale + np.array([r0, c0])
+        corners = out["corners"][0][keep] * scale + np.array([r0, c0])
+        return PixelGrasps(
+            center=center,
+            angle=g[:, 2],
+            length=g[:, 3] * scale,
+            width=g[:, 4] * scale,
+            quality=out["q"][0][rows, cols],
+            corners=corners,
+            maps={"q": out["q"][0], "angle": out["angle"][0], "width": out["width"][0]},
+        )
+
+    # ------------------------------------------------------------------ metres
+
+    @staticmethod
+    def to_robot(
+        grasps: PixelGrasps, depth: np.ndarray, camera: CameraModel, neighbourhood: int = 5
+    ) -> list[RobotGrasp]:
+        """Pixel grasps + depth (H, W) metres -> grasps in the robot base frame."""
+        depth = np.asarray(depth, np.float64)
+        T = np.asarray(camera.cam_to_base, np.float64)
+        if T.shape != (4, 4):
+            raise ValueError(f"cam_to_base must be (4, 4), got {T.shape}")
+        half = neighbourhood // 2
+        out = []
+        for (r, c), a, length, q in zip(
+            grasps.center, grasps.angle, grasps.length, grasps.quality, strict=True
+        ):
+            ri, ci = int(round(r)), int(round(c))
+            patch = depth[max(ri - half, 0) : ri + half + 1, max(ci - half, 0) : ci + half + 1]
+            valid = patch[_valid_depth(patch)]
+            if valid.size == 0:
+                raise ValueError(
+                    f"no valid depth within {neighbourhood}x{neighbourhood} px of "
+                    f"the grasp at pixel ({r:.1f}, {c:.1f})"
+                )
+            z = float(np.median(valid))
+            p_cam = np.array([(c - camera.cx) * z / camera.fx, (r - camera.cy) * z / camera.fy, z])
+            # Opening direction in the image: angle is anti-clockwise with rows pointing down.
+            d_img = np.array([np.cos(a), -np.sin(a)])  # (d_col, d_row) per pixel
+            d_cam = np.array([d_img[0] * z / camera.fx, d_img[1] * z / camera.fy, 0.0])
+            opening = float(length * np.linalg.norm(d_cam[:2]))
+            p_base = T[:3, :3] @ p_cam + T[:3, 3]
+            d_base = T[:3, :3] @ d_cam
+            yaw = float(np.arctan2(d_base[1], d_base[0]))
+            # A parallel gripper is symmetric: report yaw in [-pi/2, pi/2).
+            yaw = (yaw + np.pi / 2) % np.pi - np.pi / 2
+            out.append(RobotGrasp(p_base, yaw, opening, float(q), z, (float(r), float(c))))
+        return out

@@ -1,0 +1,375 @@
+"""Training and evaluation loop: ``train_and_evaluate(config, workdir)``.
+
+What a run writes under ``workdir`` (per fold in ``workdir/fold_k`` with cross-validation):
+
+* ``checkpoints/``: the latest ``keep_checkpoints`` full states (model, optimiser, step, RNG,
+  data-iterator position) for resuming; ``best/``: the model with the best validation accuracy.
+* ``metrics.jsonl``: one JSON line per epoch; ``tb/``: TensorBoard event files.
+* ``report.json``: the final validation result (and over folds, mean and spread).
+
+Rerunning the same command resumes from the latest checkpoint. Training is deterministic for
+a seed, so a run killed at any point and restarted ends with the parameters an uninterrupted
+run reaches.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import optax
+import orbax.checkpoint as ocp
+from flax import nnx
+from tqdm.auto import tqdm
+
+from hmt_jax import parallel
+from hmt_jax.config import Config
+from hmt_jax.evaluation import EvalResult, aggregate_folds, evaluate_batches
+from hmt_jax.models.loss import grasp_loss_terms
+
+log = logging.getLogger("hmt_jax.train")
+
+
+class NonFiniteLossError(RuntimeError):
+    pass
+
+
+# --------------------------------------------------------------------------- model & state
+
+
+def build_model(config: Config, *, rngs: nnx.Rngs) -> nnx.Module:
+    """The network named by ``config.model`` for ``config``'s input channels and size."""
+    if config.model == "hmt":
+        from hmt_jax.models.hmt import HMT, HMTConfig
+
+        mcfg = dataclasses.replace(
+            HMTConfig.preset(config.preset),
+            in_channels=config.in_channels,
+            image_size=config.image_size,
+            scan_impl=config.scan_impl,
+        )
+        return HMT(mcfg, rngs=rngs)
+    from hmt_jax.models.grconvnet import build_baseline
+
+    return build_baseline(config.model, config.in_channels, rngs=rngs)
+
+
+def build_optimizer(model: nnx.Module, config: Config) -> nnx.Optimizer:
+    return nnx.Optimizer(model, optax.adam(config.lr), wrt=nnx.Param)
+
+
+def make_train_step(graphdef):
+    """One Adam step on a batch; a non-finite loss or gradient leaves the state untouched.
+
+    ``state`` is the nnx state of (model, optimiser); the step returns the new state and the
+    loss terms. Skipping by selection (rather than a Python branch) keeps the step a single
+    compiled program and makes a skipped step cost nothing to resume from.
+    """
+
+    def train_step(state, batch):
+        model, optimizer = nnx.merge(graphdef, state)
+        model.train()
+
+        def loss_fn(model):
+            pred = model(batch["image"])
+            terms = grasp_loss_terms(pred, batch["target"])
+            return sum(terms.values()), terms
+
+        (loss, terms), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
+        finite = jnp.isfinite(loss) & jnp.all(
+            jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)])
+        )
+        optimizer.update(model, grads)
+        new_state = nnx.state((model, optimizer))
+        new_state = jax.tree.map(lambda n, o: jnp.where(finite, n, o), new_state, state)
+        return new_state, {"loss": loss, "finite": finite, **terms}
+
+    return train_step
+
+
+def make_predict_fn(graphdef):
+    def predict(state, image):
+        model, _ = nnx.merge(graphdef, state)
+        model.eval()
+        return model(image)
+
+    return predict
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+
+def _checkpoint_managers(workdir: Path, config: Config):
+    latest = ocp.CheckpointManager(
+        (workdir / "checkpoints").absolute(),
+        options=ocp.CheckpointManagerOptions(max_to_keep=config.keep_checkpoints, create=True),
+    )
+    best = ocp.CheckpointManager(
+        (workdir / "best").absolute(),
+        options=ocp.CheckpointManagerOptions(
+            max_to_keep=1,
+            best_fn=lambda m: m["val_accuracy"],
+            best_mode="max",
+            create=True,
+        ),
+    )
+    return latest, best
+
+
+def save_model_checkpoint(manager, step, state, metadata, metrics=None, data_state=None):
+    items = {"state": ocp.args.StandardSave(state), "meta": ocp.args.JsonSave(metadata)}
+    if data_state is not None:
+        items["data"] = ocp.args.JsonSave(data_state)
+    manager.save(step, args=ocp.args.Composite(**items), metrics=metrics)
+
+
+def restore_checkpoint(path_or_manager, abstract_state, step=None, with_data=True):
+    """-> (state, metadata, data_state) from a manager or a checkpoint directory."""
+    if isinstance(path_or_manager, ocp.CheckpointManager):
+        manager = path_or_manager
+    else:
+        manager = ocp.CheckpointManager(Path(path_or_manager).absolute())
+    step = manager.latest_step() if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"no checkpoint in {manager.directory}")
+    items = {"state": ocp.args.StandardRestore(abstract_state), "meta": ocp.args.JsonRestore()}
+    if with_data:
+        items["data"] = ocp.args.JsonRestore()
+    restored = manager.restore(step, args=ocp.args.Composite(**items))
+    return restored["state"], restored["meta"], restored.get("data") if with_data else None
+
+
+# --------------------------------------------------------------------------- training
+
+
+@dataclasses.dataclass
+class _Epoch:
+    loss_sum: float = 0.0
+    terms: dict = dataclasses.field(default_factory=dict)
+    steps: int = 0
+    skipped: int = 0
+    images: int = 0
+    seconds: float = 0.0
+
+
+def _evaluate(predict, state, mesh, data, config: Config) -> EvalResult:
+    def predict_fn(image):
+        return predict(state, parallel.shard_batch({"image": image}, mesh)["image"])
+
+    return evaluate_batches(
+        predict_fn,
+        data.eval_batches(pad_to_multiple=len(mesh.devices)),
+        num_grasps=config.num_grasps,
+        iou_mode=config.iou_mode,
+        iou_threshold=config.iou_threshold,
+    )
+
+
+def _best_accuracy(workdir: Path) -> float | None:
+    path = workdir / "metrics.jsonl"
+    if not path.exists():
+        return None
+    accs = [json.loads(line)["val_accuracy"] for line in path.read_text().splitlines() if line]
+    return max(accs) if accs else None
+
+
+def _log_epoch(workdir: Path, writer, record: dict):
+    with open(workdir / "metrics.jsonl", "a") as f:
+        f.write(json.dumps(record) + "\n")
+    if writer is not None:
+        for k, v in record.items():
+            if isinstance(v, int | float) and k not in ("epoch", "step"):
+                writer.add_scalar(k, v, record["step"])
+        writer.flush()
+
+
+def train_fold(config: Config, workdir: str | Path, data) -> dict:
+    """Trains one split (``data`` from ``hmt_jax.data.make_task``) and returns its report."""
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    mesh = parallel.make_mesh()
+    n_proc = jax.process_count()
+    if config.batch_size % (len(mesh.local_devices) * n_proc):
+        raise ValueError(
+            f"--batch-size {config.batch_size} must be a multiple of the {len(mesh.devices)} "
+            "devices it is sharded over"
+        )
+
+    model = build_model(config, rngs=nnx.Rngs(config.seed))
+    optimizer = build_optimizer(model, config)
+    graphdef, state = nnx.split((model, optimizer))
+    state = parallel.replicate(state, mesh)
+
+    train_step = jax.jit(make_train_step(graphdef), donate_argnums=0)
+    predict = jax.jit(make_predict_fn(graphdef))
+
+    steps_per_epoch = data.train_size // config.batch_size
+    if config.max_steps_per_epoch:
+        steps_per_epoch = min(steps_per_epoch, config.max_steps_per_epoch)
+    if steps_per_epoch < 1:
+        raise ValueError(
+            f"training split has {data.train_size} examples, fewer than one batch of "
+            f"{config.batch_size}"
+        )
+    total_steps = steps_per_epoch * config.epochs
+
+    latest, best = _checkpoint_managers(workdir, config)
+    metadata = {
+        "config": config.to_dict(),
+        "train_size": data.train_size,
+        "val_size": data.val_size,
+    }
+    start_step, data_state = 0, None
+    if latest.latest_step() is not None:
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
+        state, _, data_state = restore_checkpoint(latest, abstract)
+        state = parallel.replicate(state, mesh)
+        start_step = int(latest.latest_step())
+        log.info("resumed from step %d in %s", start_step, latest.directory)
+
+    train_iter = data.train_iterator(num_epochs=config.epochs, seed=config.seed)
+    if data_state is not None:
+        train_iter.set_state(data_state)
+
+    writer = None
+    if jax.process_index() == 0:
+        from tensorboardX import SummaryWriter
+
+        writer = SummaryWriter(str(workdir / "tb"))
+
+    consecutive_bad = 0
+    report = None
+    step = start_step
+    bar = tqdm(
+        total=total_steps,
+        initial=start_step,
+        desc=f"train {workdir.name}",
+        unit="step",
+        dynamic_ncols=True,
+        disable=jax.process_index() != 0,
+    )
+    epoch_acc = _Epoch()
+    t_epoch = time.perf_counter()
+    while step < total_steps:
+        batch = next(train_iter)
+        batch = parallel.shard_batch({"image": batch["image"], "target": batch["target"]}, mesh)
+        t0 = time.perf_counter()
+        state, out = train_step(state, batch)
+        loss = float(out["loss"])
+        finite = bool(out["finite"])
+        step += 1
+        dt = time.perf_counter() - t0
+        if finite:
+            consecutive_bad = 0
+            epoch_acc.loss_sum += loss
+            for k, v in out.items():
+                if k not in ("loss", "finite"):
+                    epoch_acc.terms[k] = epoch_acc.terms.get(k, 0.0) + float(v)
+        else:
+            consecutive_bad += 1
+            epoch_acc.skipped += 1
+            if consecutive_bad >= config.max_consecutive_nonfinite:
+                bar.close()
+                raise NonFiniteLossError(
+                    f"{consecutive_bad} consecutive non-finite losses (step {step}); "
+                    f"lower --lr (now {config.lr}) or check the data"
+                )
+        epoch_acc.steps += 1
+        epoch_acc.images += config.batch_size
+        bar.set_postfix(
+            loss=f"{loss:.4f}",
+            img_s=f"{config.batch_size / max(dt, 1e-9):.1f}",
+            epoch=f"{math.ceil(step / steps_per_epoch)}/{config.epochs}",
+        )
+        bar.update(1)
+
+        end_of_epoch = step % steps_per_epoch == 0
+        if (
+            config.checkpoint_every_steps
+            and step % config.checkpoint_every_steps == 0
+            and not end_of_epoch
+        ):
+            save_model_checkpoint(latest, step, state, metadata, data_state=train_iter.get_state())
+        if end_of_epoch:
+            epoch = step // steps_per_epoch
+            epoch_acc.seconds = time.perf_counter() - t_epoch
+            result = _evaluate(predict, state, mesh, data, config)
+            good = max(epoch_acc.steps - epoch_acc.skipped, 1)
+            record = {
+                "epoch": epoch,
+                "step": step,
+                "train_loss": epoch_acc.loss_sum / good,
+                **{f"train_{k}": v / good for k, v in epoch_acc.terms.items()},
+                "skipped_nonfinite": epoch_acc.skipped,
+                "images_per_s": epoch_acc.images / max(epoch_acc.seconds, 1e-9),
+                "val_accuracy": result.accuracy,
+                "val_correct": int(result.success.sum()),
+                "val_count": result.count,
+            }
+            bar.write(
+                f"epoch {epoch}/{config.epochs}: loss {record['train_loss']:.4f}  "
+                f"val grasp accuracy {100 * result.accuracy:.2f}% "
+                f"({record['val_correct']}/{result.count})"
+                + (f"  skipped {epoch_acc.skipped} non-finite steps" if epoch_acc.skipped else "")
+            )
+            _log_epoch(workdir, writer, record)
+            save_model_checkpoint(latest, step, state, metadata, data_state=train_iter.get_state())
+            save_model_checkpoint(
+                best, step, state, metadata, metrics={"val_accuracy": result.accuracy}
+            )
+            report = {**result.summary(), "epoch": epoch, "step": step}
+            epoch_acc = _Epoch()
+            t_epoch = time.perf_counter()
+    bar.close()
+    latest.wait_until_finished()
+    best.wait_until_finished()
+    if writer is not None:
+        writer.close()
+    if report is None:  # Resumed a finished run: evaluate the final state once more.
+        result = _evaluate(predict, state, mesh, data, config)
+        report = {**result.summary(), "epoch": config.epochs, "step": step}
+    report["best_val_accuracy"] = _best_accuracy(workdir)
+    report["split"] = data.split_report
+    (workdir / "report.json").write_text(json.dumps(report, indent=2))
+    return report
+
+
+def train_and_evaluate(config: Config, workdir: str | Path) -> dict:
+    """Trains (every fold, with cross-validation) and returns the validation report."""
+    from hmt_jax.data import make_task
+
+    parallel.maybe_initialize_distributed()
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    (workdir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
+    folds = [config.fold] if config.fold is not None else list(range(config.folds))
+    if config.folds == 1:
+        data = make_task(config, workdir=workdir)
+        return train_fold(config, workdir, data)
+    reports = []
+    for k in folds:
+        fold_cfg = config.replace(fold=k)
+        data = make_task(fold_cfg, workdir=workdir)
+        reports.append(train_fold(fold_cfg, workdir / f"fold_{k}", data))
+    summary = {"per_fold": reports, **aggregate_folds(reports)}
+    (workdir / "report.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+__all__ = [
+    "EvalResult",
+    "NonFiniteLossError",
+    "build_model",
+    "build_optimizer",
+    "make_predict_fn",
+    "make_train_step",
+    "restore_checkpoint",
+    "train_and_evaluate",
+    "train_fold",
+]

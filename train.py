@@ -1,0 +1,65 @@
+"""Train HMT-Grasp (or a baseline) and report the validation grasp accuracy.
+
+    python train.py                                   # embedded synthetic default, small preset
+    python train.py --dataset cornell --manual-dir ~/data/cornell       # 5-fold, paper settings
+    python train.py --dataset jacquard --manual-dir ~/data/jacquard --preset paper
+
+The per-dataset defaults are the paper's (``hmt_jax.config.DATASET_DEFAULTS``); every flag
+overrides them. Rerunning the same command resumes from the latest checkpoint in --workdir.
+The logic lives in ``hmt_jax.train_lib.train_and_evaluate``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from hmt_jax.config import DATASET_DEFAULTS, IOU_MODES, MODALITIES, MODELS, SPLITS, Config
+
+
+def parse_args(argv=None) -> tuple[Config, str]:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--dataset", default="synthetic_grasp", choices=tuple(DATASET_DEFAULTS))
+    p.add_argument("--dataset-config", help="TFDS builder config (e.g. jacquard: perfect|stereo)")
+    p.add_argument("--manual-dir", help="folder holding the downloaded raw dataset")
+    p.add_argument("--data-dir", help="where built TFDS datasets are kept (default: ./tfds)")
+    p.add_argument("--modality", choices=MODALITIES)
+    p.add_argument("--split", choices=SPLITS, help="image-wise or object-wise split")
+    p.add_argument("--fold", type=int, help="train only this fold (0-based) of --folds")
+    p.add_argument("--folds", type=int, help="k of k-fold cross-validation (1: one split)")
+    p.add_argument("--model", choices=MODELS)
+    p.add_argument("--preset", choices=("paper", "small", "tiny"))
+    p.add_argument("--scan-impl", help="selective-scan implementation (default auto)")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--num-workers", type=int, help="grain worker processes")
+    p.add_argument("--max-steps-per-epoch", type=int, help="truncate epochs (quick checks)")
+    p.add_argument("--checkpoint-every-steps", type=int)
+    p.add_argument("--iou-mode", choices=IOU_MODES)
+    p.add_argument("--workdir", help="run folder (default: runs/<dataset>)")
+    args = vars(p.parse_args(argv))
+    dataset = args.pop("dataset")
+    workdir = args.pop("workdir") or f"runs/{dataset}"
+    try:
+        config = Config.for_dataset(dataset, **args)
+    except ValueError as e:
+        p.error(str(e))
+    return config, workdir
+
+
+def main(argv=None) -> int:
+    config, workdir = parse_args(argv)
+    from hmt_jax.train_lib import train_and_evaluate
+
+    report = train_and_evaluate(config, workdir)
+    acc = report.get("accuracy_mean", report.get("accuracy"))
+    print(json.dumps({k: v for k, v in report.items() if k != "per_fold"}, indent=2))
+    print(f"validation grasp accuracy: {100 * acc:.2f}%  (report: {workdir}/report.json)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
