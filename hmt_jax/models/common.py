@@ -16,28 +16,96 @@ import numpy as np
 from flax import nnx
 
 # --- initialisers -------------------------------------------------------------------------
-# torch's nn.Linear / nn.Conv2d default, kaiming_uniform_(a=sqrt(5)), is U(-1/sqrt(fan_in),
-# 1/sqrt(fan_in)); variance_scaling(1/3, fan_in, uniform) draws from exactly that range.
-torch_default_kernel_init = nnx.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
-# timm's trunc_normal_(std=.02) truncates at +-2 in absolute terms, i.e. at +-100 sigma: it is a
-# plain normal for every practical purpose, so we do not use jax's 2-sigma truncated normal.
-trunc_normal_02 = nnx.initializers.normal(stddev=0.02)
+# Parameters are drawn on the host with numpy (from a generator seeded by the nnx key) when the
+# key is concrete. Drawing them with jax.random instead costs one XLA compilation per distinct
+# parameter shape eagerly (or one huge program under jit): ~20-40 s of CPU compile for the
+# network, against well under a second here. Under a trace (nnx.eval_shape, nnx.jit) the key
+# is abstract and the same distributions are drawn with jax.random.
+
+
+def _host_generator(key) -> np.random.Generator | None:
+    try:
+        data = np.asarray(jax.random.key_data(key))
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
+    return np.random.default_rng(data.astype(np.uint64).ravel().tolist())
+
+
+def sample_uniform(key, shape, low: float, high: float):
+    """U(low, high) float32 of ``shape``: numpy on the host, jax.random under a trace."""
+    g = _host_generator(key)
+    if g is None:
+        return jax.random.uniform(key, shape, jnp.float32, low, high)
+    return g.uniform(low, high, shape).astype(np.float32)
+
+
+def sample_normal(key, shape, std: float):
+    g = _host_generator(key)
+    if g is None:
+        return std * jax.random.normal(key, shape, jnp.float32)
+    return (std * g.standard_normal(shape)).astype(np.float32)
+
+
+def uniform_init(bound: float):
+    def init(key, shape, dtype=jnp.float32):
+        return jnp.asarray(sample_uniform(key, shape, -bound, bound), dtype)
+
+    return init
+
+
+def normal_init(std: float):
+    def init(key, shape, dtype=jnp.float32):
+        return jnp.asarray(sample_normal(key, shape, std), dtype)
+
+    return init
+
+
+def torch_default_kernel_init(key, shape, dtype=jnp.float32):
+    """torch's nn.Linear / nn.Conv2d default, kaiming_uniform_(a=sqrt(5)), i.e. U(+-1/sqrt(fan_in))
+    with fan_in = prod(shape[:-1]) for nnx kernels (in, out) and (kh, kw, in/groups, out)."""
+    return uniform_init(1.0 / math.sqrt(math.prod(shape[:-1])))(key, shape, dtype)
 
 
 def torch_default_bias_init(fan_in: int):
     """torch's default bias init for Linear/Conv2d: U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
-    bound = 1.0 / math.sqrt(fan_in)
+    return uniform_init(1.0 / math.sqrt(fan_in))
 
-    def init(key, shape, dtype=jnp.float32):
-        return jax.random.uniform(key, shape, dtype, -bound, bound)
 
-    return init
+def zeros_init(key, shape, dtype=jnp.float32):
+    del key
+    return jnp.asarray(np.zeros(shape), dtype)
+
+
+def ones_init(key, shape, dtype=jnp.float32):
+    del key
+    return jnp.asarray(np.ones(shape), dtype)
+
+
+# timm's trunc_normal_(std=.02) truncates at +-2 in absolute terms, i.e. at +-100 sigma: it is a
+# plain normal for every practical purpose, so we do not use jax's 2-sigma truncated normal.
+trunc_normal_02 = normal_init(0.02)
+
+
+def linear(
+    d_in: int, d_out: int, *, use_bias: bool = True, kernel_init=trunc_normal_02, rngs: nnx.Rngs
+) -> nnx.Linear:
+    """nnx.Linear with host-drawn init (default N(0, 0.02), zero bias as timm/Swin/VM-UNet)."""
+    return nnx.Linear(
+        d_in, d_out, use_bias=use_bias, kernel_init=kernel_init, bias_init=zeros_init, rngs=rngs
+    )
 
 
 def layer_norm(dim: int, *, eps: float = 1e-5, rngs: nnx.Rngs) -> nnx.LayerNorm:
     """nn.LayerNorm(dim) as torch: eps 1e-5 (flax's default is 1e-6) and the two-pass variance
     E[(x - mean)^2] (flax's default E[x^2] - mean^2 cancels badly when |mean| >> std)."""
-    return nnx.LayerNorm(dim, epsilon=eps, use_fast_variance=False, rngs=rngs)
+    return nnx.LayerNorm(
+        dim,
+        epsilon=eps,
+        use_fast_variance=False,
+        scale_init=ones_init,
+        bias_init=zeros_init,
+        rngs=rngs,
+    )
 
 
 def gelu(x: jax.Array) -> jax.Array:

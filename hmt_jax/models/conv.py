@@ -19,8 +19,10 @@ from hmt_jax.models.common import (
     TorchStateDict,
     assign,
     load_conv,
+    ones_init,
     torch_default_bias_init,
     torch_default_kernel_init,
+    zeros_init,
 )
 
 
@@ -46,10 +48,11 @@ class BatchNorm(nnx.Module):
         self.num_features = num_features
         self.momentum, self.epsilon = momentum, epsilon
         self.use_running_average = use_running_average
-        self.scale = nnx.Param(jnp.ones((num_features,), jnp.float32))
-        self.bias = nnx.Param(jnp.zeros((num_features,), jnp.float32))
-        self.mean = nnx.BatchStat(jnp.zeros((num_features,), jnp.float32))
-        self.var = nnx.BatchStat(jnp.ones((num_features,), jnp.float32))
+        shape = (num_features,)
+        self.scale = nnx.Param(ones_init(None, shape))
+        self.bias = nnx.Param(zeros_init(None, shape))
+        self.mean = nnx.BatchStat(zeros_init(None, shape))
+        self.var = nnx.BatchStat(ones_init(None, shape))
 
     def __call__(self, x: jax.Array) -> jax.Array:
         if x.shape[-1] != self.num_features:

@@ -20,6 +20,7 @@ from hmt_jax.models.common import (
     assign,
     gelu,
     layer_norm,
+    linear,
     load_layer_norm,
     load_linear,
     trunc_normal_02,
@@ -90,10 +91,8 @@ class WindowAttention(nnx.Module):
         self.relative_position_bias_table = nnx.Param(
             trunc_normal_02(rngs.params(), ((2 * window - 1) ** 2, num_heads))
         )
-        self.qkv = nnx.Linear(
-            dim, 3 * dim, use_bias=qkv_bias, kernel_init=trunc_normal_02, rngs=rngs
-        )
-        self.proj = nnx.Linear(dim, dim, kernel_init=trunc_normal_02, rngs=rngs)
+        self.qkv = linear(dim, 3 * dim, use_bias=qkv_bias, rngs=rngs)
+        self.proj = linear(dim, dim, rngs=rngs)
 
     def __call__(self, x: jax.Array, mask: np.ndarray | None = None) -> jax.Array:
         b, nw, n, c = x.shape
@@ -115,8 +114,8 @@ class Mlp(nnx.Module):
     """fc1 -> GELU (exact) -> fc2; ``x: (..., dim)``."""
 
     def __init__(self, dim: int, hidden: int, *, rngs: nnx.Rngs):
-        self.fc1 = nnx.Linear(dim, hidden, kernel_init=trunc_normal_02, rngs=rngs)
-        self.fc2 = nnx.Linear(hidden, dim, kernel_init=trunc_normal_02, rngs=rngs)
+        self.fc1 = linear(dim, hidden, rngs=rngs)
+        self.fc2 = linear(hidden, dim, rngs=rngs)
 
     def __call__(self, x: jax.Array) -> jax.Array:
         return self.fc2(gelu(self.fc1(x)))
@@ -196,9 +195,7 @@ class PatchMerging(nnx.Module):
     def __init__(self, dim: int, *, rngs: nnx.Rngs):
         self.dim = dim
         self.norm = layer_norm(4 * dim, rngs=rngs)
-        self.reduction = nnx.Linear(
-            4 * dim, 2 * dim, use_bias=False, kernel_init=trunc_normal_02, rngs=rngs
-        )
+        self.reduction = linear(4 * dim, 2 * dim, use_bias=False, rngs=rngs)
 
     def __call__(self, x: jax.Array) -> jax.Array:
         if x.ndim != 4 or x.shape[-1] != self.dim or x.shape[1] % 2 or x.shape[2] % 2:

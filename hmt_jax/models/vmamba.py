@@ -31,12 +31,14 @@ from hmt_jax.models.common import (
     TorchStateDict,
     assign,
     layer_norm,
+    linear,
     load_conv,
     load_layer_norm,
     load_linear,
+    sample_uniform,
     torch_default_bias_init,
     torch_default_kernel_init,
-    trunc_normal_02,
+    uniform_init,
 )
 from hmt_jax.ops import cross_merge, cross_scan, selective_scan
 
@@ -48,10 +50,11 @@ def dt_bias_init(
 ) -> jax.Array:
     """(d_inner,) bias b with softplus(b) = dt, dt log-uniform in [dt_min, dt_max] (>= floor):
     VM-UNet's ``dt_init``, inverse softplus written dt + log(-expm1(-dt)) as there."""
-    u = jax.random.uniform(key, (d_inner,), jnp.float32)
-    dt = jnp.exp(u * (math.log(dt_max) - math.log(dt_min)) + math.log(dt_min))
-    dt = jnp.maximum(dt, floor)
-    return dt + jnp.log(-jnp.expm1(-dt))
+    u = sample_uniform(key, (d_inner,), 0.0, 1.0)
+    xp = np if isinstance(u, np.ndarray) else jnp  # host draw, or jax under a trace
+    dt = xp.exp(u * (math.log(dt_max) - math.log(dt_min)) + math.log(dt_min))
+    dt = xp.maximum(dt, floor)
+    return jnp.asarray(dt + xp.log(-xp.expm1(-dt)), jnp.float32)
 
 
 class SS2D(nnx.Module):
@@ -85,9 +88,7 @@ class SS2D(nnx.Module):
         self.dt_rank = r = math.ceil(d_model / 16) if dt_rank == "auto" else int(dt_rank)
         self.scan_impl = scan_impl
 
-        self.in_proj = nnx.Linear(
-            d_model, 2 * e, use_bias=bias, kernel_init=trunc_normal_02, rngs=rngs
-        )
+        self.in_proj = linear(d_model, 2 * e, use_bias=bias, rngs=rngs)
         # Depthwise: kernel (k, k, 1, E), so fan_in = k*k as torch computes it.
         self.conv2d = nnx.Conv(
             e,
@@ -101,24 +102,19 @@ class SS2D(nnx.Module):
             rngs=rngs,
         )
         xb = 1.0 / math.sqrt(e)
-        self.x_proj_weight = nnx.Param(
-            jax.random.uniform(rngs.params(), (K, r + 2 * d_state, e), jnp.float32, -xb, xb)
-        )
+        self.x_proj_weight = nnx.Param(uniform_init(xb)(rngs.params(), (K, r + 2 * d_state, e)))
         dtb = r**-0.5 * dt_scale
-        self.dt_projs_weight = nnx.Param(
-            jax.random.uniform(rngs.params(), (K, e, r), jnp.float32, -dtb, dtb)
-        )
-        keys = jax.random.split(rngs.params(), K)
+        self.dt_projs_weight = nnx.Param(uniform_init(dtb)(rngs.params(), (K, e, r)))
         self.dt_projs_bias = nnx.Param(
-            jnp.stack([dt_bias_init(k, e, dt_min, dt_max, dt_init_floor) for k in keys])
+            jnp.stack(
+                [dt_bias_init(rngs.params(), e, dt_min, dt_max, dt_init_floor) for _ in range(K)]
+            )
         )
         a = np.log(np.arange(1, d_state + 1, dtype=np.float32))  # S4D-real: A = -(1..N)
         self.A_logs = nnx.Param(jnp.asarray(np.tile(a, (K * e, 1))))  # (K*E, N)
-        self.Ds = nnx.Param(jnp.ones((K * e,), jnp.float32))
+        self.Ds = nnx.Param(jnp.asarray(np.ones((K * e,), np.float32)))
         self.out_norm = layer_norm(e, rngs=rngs)
-        self.out_proj = nnx.Linear(
-            e, d_model, use_bias=bias, kernel_init=trunc_normal_02, rngs=rngs
-        )
+        self.out_proj = linear(e, d_model, use_bias=bias, rngs=rngs)
 
     def core(self, x: jax.Array) -> jax.Array:
         """``forward_corev0`` plus the direction sum: x (B, E, H, W) -> y (B, E, H, W)."""

@@ -61,13 +61,16 @@ def block_parity(
         return from_ours(m(to_ours(x)))
 
     def objective(p, x, state):
-        return jnp.sum(run(p, x, state) * cot)
+        y = run(p, x, state)
+        return jnp.sum(y * cot), y
 
     x = jnp.asarray(fx["input/x"])
     cot = jnp.asarray(fx["cotangent"])
     want_y = next(iter(fx.group("output").values()))
-    out = [close("output", jax.jit(run)(trainable, x, state), want_y, tol)]
-    gp, gx = jax.jit(jax.grad(objective, argnums=(0, 1)))(trainable, x, state)
+    # One compiled program gives the output (as aux) and both gradients.
+    grad_fn = jax.jit(jax.grad(objective, argnums=(0, 1), has_aux=True))
+    (gp, gx), y = grad_fn(trainable, x, state)
+    out = [close("output", y, want_y, tol)]
     out.append(close("grad/input", gx, fx["grad/input"], tol))
     for k in sorted(trainable):
         out.append(close(f"grad/param/{k}", gp[k], fx[f"grad/param/{k}"], tol))
