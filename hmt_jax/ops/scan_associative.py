@@ -32,7 +32,6 @@ import jax
 import jax.numpy as jnp
 
 from hmt_jax.ops.scan_common import core_reference, selective_scan_reference, with_core
-from hmt_jax.ops.scan_fused import _pad_chunks, _time_major
 
 __all__ = [
     "selective_scan_associative",
@@ -44,6 +43,29 @@ __all__ = [
 ]
 
 DEFAULT_CHUNK = 64
+
+
+def _time_major(u, delta, B, C, groups):
+    """(B, D, L) -> (L, B, G, Dg); (B, G, N, L) -> (L, B, G, N)."""
+    b, d, l = u.shape
+    tm = lambda a: jnp.moveaxis(a.reshape(b, groups, d // groups, l), -1, 0)  # noqa: E731
+    return tm(u), tm(delta), jnp.moveaxis(B, -1, 0), jnp.moveaxis(C, -1, 0)
+
+
+def _pad_chunks(arrays, length, chunk):
+    """Pads axis 0 to a multiple of ``chunk`` with zeros and splits it (nc, chunk, ...).
+
+    Zero delta makes the padded steps identities (exp(0) = 1, zero input), so the padding
+    never changes a real state; the padded outputs are dropped by the caller.
+    """
+    nc = -(-length // chunk)
+    pad = nc * chunk - length
+    out = []
+    for a in arrays:
+        if pad:
+            a = jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1))
+        out.append(a.reshape((nc, chunk) + a.shape[1:]))
+    return out
 
 
 def _combine(first, second):

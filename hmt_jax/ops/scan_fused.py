@@ -1,167 +1,283 @@
 """``fused``: a sequential scan that discretises inside its step, with a hand-written VJP.
 
-Forward: ``lax.scan`` over L (nested: chunks of ``chunk`` steps) on the float32 state
-``x (B, G, N, Dg)``; each step forms ``exp(delta[l] * A)`` and ``delta[l] * u[l] * B[l]``
-for that position only, so no ``(B, D, L, N)`` array ever exists. The state of the first
-position of every chunk is kept: ``(L / chunk)`` states are all the residuals it saves
-besides its inputs.
+Forward: an outer ``lax.scan`` over chunks of ``chunk`` positions slices each chunk out of
+the caller's ``(B, D, L)`` arrays, applies ``delta_bias`` / softplus to that slice, and runs
+an inner per-position ``lax.scan`` on the float32 state ``x (B, G, N, Dg)``; each step
+forms ``exp(delta[l] * A)`` and ``delta[l] * u[l] * B[l]`` for its own position only, so no
+``(B, D, L, N)`` array ever exists. The chunk's output, with the skip term and the gate
+applied, is written in place into the ``(B, D, L)`` result. The state entering every chunk
+is kept: L / chunk states are all the residuals besides the inputs (and the pre-gate
+output when there is a gate).
 
-Backward (``custom_vjp``): a reverse scan over chunks. For each chunk it recomputes the
-chunk's states from the saved boundary state (``chunk`` states live at a time), then runs
-the adjoint recurrence ``h[l] = exp(delta[l+1] A) h[l+1] + C[l] dy[l]`` backwards through
-the chunk, forming every input gradient in the same step. Memory is O(B D N (L/chunk +
-chunk)) instead of autodiff's O(B D N L).
+Backward (``custom_vjp`` over all eight inputs): a reverse scan over the chunks. Per chunk
+it recomputes the chunk's states from the saved entry state (``chunk`` states live at a
+time), then runs the adjoint recurrence ``h[l] = exp(delta[l+1] A) h[l+1] + C[l] dy[l]``
+backwards through the chunk, forming every input gradient in the same step and writing
+the chunk's ``du, ddelta, dz, dB, dC`` in place. Memory is O(B D N (L/chunk + chunk))
+instead of autodiff's O(B D N L).
 
-Layout: channels are split as ``D = G * Dg`` and the state keeps ``Dg`` minor, so every
-step is vectorised over contiguous channels and the sums over N are plain vector adds
-(a minor-axis reduction of length 16 is several times slower on XLA:CPU).
+Why the chunk slicing instead of transposing whole arrays to time-major: every fresh
+``(B, D, L)`` buffer costs page faults and a memory pass, which on the CPUs we measured is
+comparable to the scan itself (docs/scan.md); here the only full-size buffers are the
+result and the gradients. The state keeps ``Dg`` (channels within a group) minor, so every
+step is vectorised over contiguous channels and the sums over N are plain vector adds.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
 import jax.numpy as jnp
 
-from hmt_jax.ops.scan_common import core_reference, selective_scan_reference, with_core
+from hmt_jax.ops.scan_common import check_shapes, core_reference, selective_scan_reference
 
 __all__ = [
     "selective_scan_fused",
     "selective_scan_reference",
-    "fused_core",
     "core_reference",
     "make_fused",
+    "DEFAULT_CHUNK",
 ]
 
 DEFAULT_CHUNK = 32
 
 
-def _time_major(u, delta, B, C, groups):
-    """(B, D, L) -> (L, B, G, Dg); (B, G, N, L) -> (L, B, G, N)."""
-    b, d, l = u.shape
-    tm = lambda a: jnp.moveaxis(a.reshape(b, groups, d // groups, l), -1, 0)  # noqa: E731
-    return tm(u), tm(delta), jnp.moveaxis(B, -1, 0), jnp.moveaxis(C, -1, 0)
+@dataclasses.dataclass(frozen=True)
+class _Static:
+    softplus: bool
+    has_z: bool
+    chunk: int
 
 
-def _pad_chunks(arrays, length, chunk):
-    """Pads axis 0 to a multiple of ``chunk`` with zeros and splits it (nc, chunk, ...).
+def _slice(a, start, size):
+    return jax.lax.dynamic_slice_in_dim(a, start, size, axis=-1)
 
-    Zero delta makes the padded steps identities (exp(0) = 1, zero input), so the padding
-    never changes a real state; the padded outputs are dropped by the caller.
-    """
-    nc = -(-length // chunk)
-    pad = nc * chunk - length
-    out = []
-    for a in arrays:
-        if pad:
-            a = jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1))
-        out.append(a.reshape((nc, chunk) + a.shape[1:]))
-    return out
+
+def _put(buf, val, start):
+    return jax.lax.dynamic_update_slice_in_dim(buf, val.astype(buf.dtype), start, axis=-1)
+
+
+def _tm(a, g):
+    """(B, D, T) -> time-major (T, B, G, Dg); (B, G, N, T) -> (T, B, G, N) when g is None."""
+    if g is None:
+        return jnp.moveaxis(a, -1, 0)
+    b, d, t = a.shape
+    return jnp.moveaxis(a.reshape(b, g, d // g, t), -1, 0)
+
+
+def _from_tm(a):
+    """(T, B, G, Dg) -> (B, D, T)."""
+    a = jnp.moveaxis(a, 0, -1)
+    return a.reshape(a.shape[0], -1, a.shape[-1])
 
 
 def _step(At, x, dt, ut, bt):
-    """One recurrence step. x (B, G, N, Dg); dt, ut (B, G, Dg); bt (B, G, N); At (G, N, Dg)."""
+    """One position. x (B, G, N, Dg); dt, ut (B, G, Dg); bt (B, G, N); At (G, N, Dg)."""
     a = jnp.exp(dt[:, :, None, :] * At)  # (B, G, N, Dg)
     return a * x + (dt * ut)[:, :, None, :] * bt[..., None], a
 
 
-def _forward(At, u_t, d_t, B_t, C_t, chunk):
-    """Chunked forward. Inputs time-major; returns y (L, B, G, Dg) and chunk-start states."""
-    length = u_t.shape[0]
-    b, g, n, dg = B_t.shape[1], B_t.shape[2], B_t.shape[3], u_t.shape[-1]
-    xs = _pad_chunks((u_t, d_t, B_t, C_t), length, chunk)
+def _chunk_inputs(p, st, start, size):
+    """float32 chunk slices: u, delta' (pre-activation too), z, B, C of positions
+    [start, start + size)."""
+    u = _slice(p["u"], start, size).astype(jnp.float32)  # (B, D, T)
+    pre = _slice(p["delta"], start, size).astype(jnp.float32) + p["bias"][:, None]
+    dt = jax.nn.softplus(pre) if st.softplus else pre
+    z = _slice(p["z"], start, size).astype(jnp.float32) if st.has_z else None
+    bc = _slice(p["B"], start, size).astype(jnp.float32)  # (B, G, N, T)
+    cc = _slice(p["C"], start, size).astype(jnp.float32)
+    return u, pre, dt, z, bc, cc
 
-    def inner(x, inp):
-        ut, dt, bt, ct = inp
-        x, _ = _step(At, x, dt, ut, bt)
+
+def _chunk_forward(p, st, At, x, start, size):
+    """Runs ``size`` positions from state x; returns (x, pre-gate y (B, D, T), out)."""
+    g = At.shape[0]
+    u, _, dt, z, bc, cc = _chunk_inputs(p, st, start, size)
+
+    def step(x, inp):
+        ut, dtt, bt, ct = inp
+        x, _ = _step(At, x, dtt, ut, bt)
         return x, jnp.einsum("bgnd,bgn->bgd", x, ct)  # y: (B, G, Dg)
 
-    def outer(x, inp):
-        x_end, y = jax.lax.scan(inner, x, inp)
-        return x_end, (y, x)  # x: the state before the chunk's first step
-
-    x0 = jnp.zeros((b, g, n, dg), jnp.float32)
-    _, (y, starts) = jax.lax.scan(outer, x0, xs)
-    y = y.reshape((-1,) + y.shape[2:])[:length]  # (L, B, G, Dg)
-    return y, starts  # starts: (nc, B, G, N, Dg)
+    x, y = jax.lax.scan(step, x, (_tm(u, g), _tm(dt, g), _tm(bc, None), _tm(cc, None)))
+    y = _from_tm(y) + u * p["D"][:, None]  # (B, D, T) pre-gate output
+    out = y * jax.nn.silu(z) if st.has_z else y
+    return x, y, out
 
 
-def _backward(At, u_t, d_t, B_t, C_t, starts, dy_t, chunk):
-    """Reverse scan over chunks; returns (du, ddelta, dA (G, N, Dg), dB, dC) time-major."""
-    length = u_t.shape[0]
-    xs = _pad_chunks((u_t, d_t, B_t, C_t, dy_t), length, chunk)
+def _split(length, chunk):
+    """(number of full chunks, size of the tail chunk) covering ``length`` positions."""
+    return length // chunk, length % chunk
+
+
+def _forward(p, st, At, out_dtype):
+    b, d, length = p["u"].shape
+    g, n = At.shape[0], At.shape[1]
+    nc, tail = _split(length, st.chunk)
+    out = jnp.zeros((b, d, length), out_dtype)
+    ypre = jnp.zeros((b, d, length), jnp.float32) if st.has_z else None
+
+    def outer(carry, c):
+        x, out, ypre = carry
+        start = c * st.chunk
+        x_new, y, o = _chunk_forward(p, st, At, x, start, st.chunk)
+        out = _put(out, o, start)
+        ypre = _put(ypre, y, start) if st.has_z else None
+        return (x_new, out, ypre), x  # x: the state entering the chunk
+
+    x0 = jnp.zeros((b, g, n, d // g), jnp.float32)
+    (x, out, ypre), starts = jax.lax.scan(outer, (x0, out, ypre), jnp.arange(nc))
+    if tail:
+        x_tail = x
+        _, y, o = _chunk_forward(p, st, At, x, nc * st.chunk, tail)
+        out = _put(out, o, nc * st.chunk)
+        ypre = _put(ypre, y, nc * st.chunk) if st.has_z else None
+    else:
+        x_tail = None
+    return out, (starts, x_tail, ypre)
+
+
+def _chunk_backward(p, st, At, carry, x0, start, size, dout, ypre):
+    """Gradients of one chunk; carry = (g, dA, dD, dbias, buffers)."""
+    g_adj, dA, dD, dbias, bufs = carry
+    ng = At.shape[0]
+    u, pre, dt, z, bc, cc = _chunk_inputs(p, st, start, size)
+    do = _slice(dout, start, size).astype(jnp.float32)  # (B, D, T)
+    if st.has_z:
+        y = _slice(ypre, start, size)
+        sz = jax.nn.sigmoid(z)
+        dy = do * z * sz  # d out / d y = silu(z)
+        dz = do * y * sz * (1 + z * (1 - sz))  # silu'(z) = s (1 + z (1 - s))
+    else:
+        dy = do
+    dD = dD + jnp.sum(dy * u, axis=(0, 2))
+    u_t, dt_t, b_t, c_t, dy_t = _tm(u, ng), _tm(dt, ng), _tm(bc, None), _tm(cc, None), _tm(dy, ng)
 
     def recompute(x, inp):
-        ut, dt, bt = inp
-        x_new, _ = _step(At, x, dt, ut, bt)
+        ut, dtt, bt = inp
+        x_new, _ = _step(At, x, dtt, ut, bt)
         return x_new, x  # the state before the step: the x[l-1] the adjoint needs
 
+    x_end, xprev = jax.lax.scan(recompute, x0, (u_t, dt_t, b_t))  # (T, B, G, N, Dg)
+
     def reverse(carry, inp):
-        g, dA = carry  # g = exp(delta[l+1] A) h[l+1]: (B, G, N, Dg); dA (B, G, N, Dg)
-        xp, ut, dt, bt, ct, dyt = inp
-        x, a = _step(At, xp, dt, ut, bt)
-        h = g + ct[..., None] * dyt[:, :, None, :]  # dL/dx[l]
+        g_adj, dA = carry  # g = exp(delta[l+1] A) h[l+1]: (B, G, N, Dg)
+        xp, dtt, ut, bt, ct, dyt = inp
+        a = jnp.exp(dtt[:, :, None, :] * At)
+        h = g_adj + ct[..., None] * dyt[:, :, None, :]  # dL/dx[l]
         s = h * xp * a  # d/d(delta A) of this step, per state
-        hB = jnp.einsum("bgnd,bgn->bgd", h, bt)  # (B, G, Dg)
-        du = dt * hB
-        ddt = jnp.einsum("bgnd,gnd->bgd", s, At) + ut * hB
-        dB = jnp.einsum("bgnd,bgd->bgn", h, dt * ut)
-        dC = jnp.einsum("bgnd,bgd->bgn", x, dyt)
-        return (a * h, dA + s * dt[:, :, None, :]), (du, ddt, dB, dC)
+        hb = jnp.einsum("bgnd,bgn->bgd", h, bt)  # (B, G, Dg)
+        sa = jnp.einsum("bgnd,gnd->bgd", s, At)
+        db = jnp.einsum("bgnd,bgd->bgn", h, dtt * ut)
+        return (a * h, dA + s * dtt[:, :, None, :]), (jnp.stack([hb, sa]), db)
+
+    (g_adj, dA), (hs, db) = jax.lax.scan(
+        reverse, (g_adj, dA), (xprev, dt_t, u_t, b_t, c_t, dy_t), reverse=True
+    )
+    # dC needs the state after each step: the recomputed states shifted by one, and the
+    # chunk's end state; one batched contraction per chunk instead of one per step
+    xs = jnp.concatenate([xprev[1:], x_end[None]], axis=0)
+    dc = jnp.einsum("tbgnd,tbgd->tbgn", xs, dy_t)  # (T, B, G, N)
+    hb, sa = hs[:, 0], hs[:, 1]  # (T, B, G, Dg)
+    du = _from_tm(dt_t * hb) + dy * p["D"][:, None]  # (B, D, T)
+    ddt = _from_tm(sa + u_t * hb)
+    if st.softplus:
+        ddt = ddt * jax.nn.sigmoid(pre)
+    dbias = dbias + jnp.sum(ddt, axis=(0, 2))
+    bufs = dict(bufs)
+    bufs["u"] = _put(bufs["u"], du, start)
+    bufs["delta"] = _put(bufs["delta"], ddt, start)
+    bufs["B"] = _put(bufs["B"], jnp.moveaxis(db, 0, -1), start)
+    bufs["C"] = _put(bufs["C"], jnp.moveaxis(dc, 0, -1), start)
+    if st.has_z:
+        bufs["z"] = _put(bufs["z"], dz, start)
+    return g_adj, dA, dD, dbias, bufs
+
+
+def _backward(p, st, At, res, dout):
+    starts, x_tail, ypre = res
+    length = p["u"].shape[-1]
+    nc, tail = _split(length, st.chunk)
+    names = ("u", "delta", "B", "C") + (("z",) if st.has_z else ())
+    bufs = {k: jnp.zeros(p[k].shape, p[k].dtype) for k in names}
+    zero = jnp.zeros(starts.shape[1:], jnp.float32)
+    d = p["u"].shape[1]
+    carry = (zero, zero, jnp.zeros((d,), jnp.float32), jnp.zeros((d,), jnp.float32), bufs)
+    if tail:
+        carry = _chunk_backward(p, st, At, carry, x_tail, nc * st.chunk, tail, dout, ypre)
 
     def outer(carry, inp):
-        x0, ut, dt, bt, ct, dyt = inp
-        _, xprev = jax.lax.scan(recompute, x0, (ut, dt, bt))  # (chunk, B, G, N, Dg)
-        return jax.lax.scan(reverse, carry, (xprev, ut, dt, bt, ct, dyt), reverse=True)
+        x0, c = inp
+        return _chunk_backward(p, st, At, carry, x0, c * st.chunk, st.chunk, dout, ypre), None
 
-    zero = jnp.zeros_like(starts[0])
-    (_, dA), grads = jax.lax.scan(outer, (zero, zero), (starts, *xs), reverse=True)
-    du, ddt, dB, dC = (a.reshape((-1,) + a.shape[2:])[:length] for a in grads)
-    return du, ddt, jnp.sum(dA, axis=0), dB, dC
+    carry, _ = jax.lax.scan(outer, carry, (starts, jnp.arange(nc)), reverse=True)
+    _, dA, dD, dbias, bufs = carry
+    return bufs, jnp.sum(dA, axis=0), dD, dbias
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
-def _core_tm(At, u_t, d_t, B_t, C_t, chunk):
-    return _forward(At, u_t, d_t, B_t, C_t, chunk)[0]
+def _params(u, delta, At, B, C, D, z, bias):
+    return {"u": u, "delta": delta, "B": B, "C": C, "D": D, "z": z, "bias": bias}
 
 
-def _core_tm_fwd(At, u_t, d_t, B_t, C_t, chunk):
-    y, starts = _forward(At, u_t, d_t, B_t, C_t, chunk)
-    return y, (At, u_t, d_t, B_t, C_t, starts)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(8,))
+def _fused(u, delta, At, B, C, D, z, bias, st):
+    return _forward(_params(u, delta, At, B, C, D, z, bias), st, At, u.dtype)[0]
 
 
-def _core_tm_bwd(chunk, res, dy):
-    At, u_t, d_t, B_t, C_t, starts = res
-    du, ddt, dA, dB, dC = _backward(At, u_t, d_t, B_t, C_t, starts, dy, chunk)
-    return dA, du, ddt, dB, dC
+def _fused_fwd(u, delta, At, B, C, D, z, bias, st):
+    out, res = _forward(_params(u, delta, At, B, C, D, z, bias), st, At, u.dtype)
+    return out, (u, delta, At, B, C, D, z, bias, res)
 
 
-_core_tm.defvjp(_core_tm_fwd, _core_tm_bwd)
+def _fused_bwd(st, saved, dout):
+    u, delta, At, B, C, D, z, bias, res = saved
+    p = _params(u, delta, At, B, C, D, z, bias)
+    bufs, dA, dD, dbias = _backward(p, st, At, res, dout)
+    dz = bufs["z"] if st.has_z else jnp.zeros_like(z)
+    return bufs["u"], bufs["delta"], dA, bufs["B"], bufs["C"], dD, dz, dbias
 
 
-def fused_core(u, delta, A, B, C, *, chunk: int = DEFAULT_CHUNK):
-    """Scan core: u, delta (B, D, L) f32; A (D, N); B, C (B, G, N, L) -> y (B, D, L) f32.
+_fused.defvjp(_fused_fwd, _fused_bwd)
 
-    ``chunk`` is the recompute granularity of the backward pass (states saved every
-    ``chunk`` steps); it does not change the result.
-    """
-    b, d, l = u.shape
-    g, n = B.shape[1], A.shape[1]
-    At = jnp.swapaxes(A.reshape(g, d // g, n), 1, 2)  # (G, N, Dg)
-    u_t, d_t, B_t, C_t = _time_major(u, delta, B, C, g)
-    y = _core_tm(At, u_t, d_t, B_t, C_t, min(chunk, max(l, 1)))  # (L, B, G, Dg)
-    return jnp.moveaxis(y, 0, -1).reshape(b, d, l)
+
+def _selective_scan_fused(
+    u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False, *, chunk
+):
+    check_shapes(u, delta, A, B, C, D, z, delta_bias)
+    b, d, length = u.shape
+    n = A.shape[1]
+    ungrouped = B.ndim == 3
+    Bg = B[:, None] if ungrouped else B  # (B, G, N, L): a free reshape
+    Cg = C[:, None] if C.ndim == 3 else C
+    g = Bg.shape[1]
+    At = jnp.swapaxes(A.astype(jnp.float32).reshape(g, d // g, n), 1, 2)  # (G, N, Dg)
+    # absent options become neutral values (their cotangents are dropped by autodiff)
+    Df = jnp.zeros((d,), jnp.float32) if D is None else D.astype(jnp.float32)
+    bias = jnp.zeros((d,), jnp.float32) if delta_bias is None else delta_bias.astype(jnp.float32)
+    zz = jnp.zeros((), u.dtype) if z is None else z
+    st = _Static(bool(delta_softplus), z is not None, max(1, min(chunk, length)))
+    return _fused(u, delta, At, Bg, Cg, Df, zz, bias, st)
 
 
 def make_fused(chunk: int = DEFAULT_CHUNK):
-    """``fused`` with another backward chunk length (same signature as the reference)."""
-    return with_core(functools.partial(fused_core, chunk=chunk), "selective_scan_fused")
+    """``fused`` with another chunk length (same signature as the reference)."""
+
+    def selective_scan_fused(
+        u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False
+    ):
+        """Sequential scan with a recomputing ``custom_vjp``.
+
+        u, delta, z: (B, D, L); A: (D, N); B, C: (B, N, L) or (B, G, N, L); D,
+        delta_bias: (D,). Returns (B, D, L) in u's dtype; float32 state; never
+        materialises (B, D, L, N).
+        """
+        return _selective_scan_fused(
+            u, delta, A, B, C, D, z, delta_bias, delta_softplus, chunk=chunk
+        )
+
+    return selective_scan_fused
 
 
 selective_scan_fused = make_fused()
-selective_scan_fused.__doc__ = """Sequential scan with a recomputing ``custom_vjp``.
-
-u, delta, z: (B, D, L); A: (D, N); B, C: (B, N, L) or (B, G, N, L); D, delta_bias: (D,).
-Returns (B, D, L) in u's dtype; float32 state; never materialises (B, D, L, N).
-"""

@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# GPU checks of the selective-scan kernels, for a session that is lent a GPU.
+#
+#   OUT=/some/dir bash benchmarks/gpu_check.sh [--quick]
+#
+# 1. the Pallas tests compiled by Triton (HMT_PALLAS_INTERPRET=0) and every XLA impl's tests,
+# 2. the parity fixtures with every impl (pallas compiled),
+# 3. benchmarks/scan_bench.py on the GPU (all impls, SS2D stage shapes, B = 1 and 8; with
+#    --quick stage 1 only), table and JSON with %-of-copy-bandwidth.
+# Everything lands under $OUT (default ./gpu_check_out). Needs a CUDA jaxlib (jax[cuda12]
+# 0.10.2); the GPU machine has no network, so it must already be installed there.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+OUT=${OUT:-gpu_check_out}
+mkdir -p "$OUT"
+QUICK=${1:-}
+log() { echo "== $*" | tee -a "$OUT/summary.txt"; }
+
+nvidia-smi > "$OUT/nvidia-smi.txt" 2>&1 || true
+python - > "$OUT/devices.txt" 2>&1 <<'PY'
+import jax
+print(jax.__version__, jax.default_backend(), jax.devices())
+PY
+cat "$OUT/devices.txt"
+if ! grep -q " gpu " "$OUT/devices.txt"; then
+  log "no GPU backend in jax (see devices.txt); install jax[cuda12]==0.10.2 first"
+  exit 2
+fi
+
+log "pytest (pallas compiled, not interpreted)"
+HMT_PALLAS_INTERPRET=0 timeout 300 python -m pytest -q -x \
+  tests/test_selective_scan_pallas.py tests/test_selective_scan.py tests/test_cross_scan.py \
+  > "$OUT/pytest.txt" 2>&1
+log "pytest rc=$? ($(tail -1 "$OUT/pytest.txt"))"
+
+log "parity fixtures"
+timeout 120 python -m hmt_jax.tools.parity -v tests/fixtures/selective_scan_*.npz \
+  > "$OUT/parity.txt" 2>&1
+log "parity rc=$? ($(grep -c PASS "$OUT/parity.txt") PASS)"
+
+log "scan benchmark"
+if [ "$QUICK" = "--quick" ]; then
+  ARGS=(--stages 1 --batches 1 8)
+else
+  ARGS=(--stages 1 2 3 4 --batches 1 8)
+fi
+timeout 420 python benchmarks/scan_bench.py "${ARGS[@]}" --no-torch --repeats 10 \
+  --json "$OUT/scan_bench_gpu.json" > "$OUT/scan_bench_gpu.txt" 2> "$OUT/scan_bench_gpu.err"
+log "bench rc=$?"
+cat "$OUT/scan_bench_gpu.txt"
