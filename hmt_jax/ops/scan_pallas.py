@@ -2,10 +2,11 @@
 
 One program per (batch, block of ``block_d`` channels, L segment) keeps that block's
 float32 state ``x (block_d, N)`` in registers and walks its segment of L in blocks of
-``block_l`` positions; inside a block the positions are unrolled at trace time. Per position it loads ``u, delta`` for its
-channels and ``B, C`` for its group (a few hundred bytes), discretises, updates the state
-and stores ``y``: HBM traffic is the minimum (read u, delta, B, C; write y), and the state
-of every block start is written out for the backward pass.
+``block_l`` positions; inside a block the positions are unrolled at trace time. Per
+position it loads ``u, delta`` for its channels and ``B, C`` for its group (a few hundred
+bytes), discretises, updates the state and stores ``y``: HBM traffic is the minimum (read
+u, delta, B, C; write y), and the state of every block start is written out for the
+backward pass.
 
 Backward (``custom_vjp``): a second kernel walks the L blocks in reverse. Per block it
 reloads the saved start state, recomputes the block's states (kept in registers: the
@@ -32,9 +33,10 @@ never straddles two groups.
 
 Verified here (CPU only): the kernels in ``interpret=True`` mode (the Pallas HLO
 interpreter: the grid becomes a loop and every ref access a slice) against the reference,
-outputs and gradients; and that both kernels lower to Triton IR for the ``cuda`` platform
-(``jax.export`` without a GPU). Not verified without a GPU: Triton compilation to PTX,
-runtime behaviour and speed; ``benchmarks/gpu_check.sh`` runs those checks on a GPU.
+outputs and gradients, with and without segments; and that all four kernels lower to
+Triton IR for the ``cuda`` platform (``jax.export`` without a GPU). Not verified without a
+GPU: Triton's compilation to PTX, the run itself and its speed;
+``benchmarks/gpu_check.sh`` runs those checks on a GPU.
 """
 
 from __future__ import annotations
