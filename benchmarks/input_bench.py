@@ -151,16 +151,26 @@ def pipeline_rows(args) -> list[tuple[str, str, float, float | None]]:
     return rows
 
 
-def build_time(config: str) -> float:
-    """Wall seconds to build synthetic_grasp/<config> into a fresh temporary data dir."""
+def build_time(config: str) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of this process and its workers) to build
+    synthetic_grasp/<config> into a fresh temporary data dir. On a busy shared machine the
+    CPU time over the core count estimates the quiet-machine wall time."""
+    import resource
     import tempfile
 
     from hmt_jax.data import prepare
 
+    def cpu():
+        s, c = (
+            resource.getrusage(resource.RUSAGE_SELF),
+            resource.getrusage(resource.RUSAGE_CHILDREN),
+        )
+        return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
+
     with tempfile.TemporaryDirectory() as d:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), cpu()
         prepare("synthetic_grasp", d, config=config)
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, cpu() - c0
 
 
 def model_rows(args) -> list[tuple[str, float]]:
@@ -257,7 +267,11 @@ def main(argv=None) -> int:
     built = None
     if args.time_build:
         built = build_time(args.time_build)
-        print(f"  build synthetic_grasp/{args.time_build}: {built:.1f} s", flush=True)
+        print(
+            f"  build synthetic_grasp/{args.time_build}: {built[0]:.1f} s wall, "
+            f"{built[1]:.1f} s CPU",
+            flush=True,
+        )
     rows = pipeline_rows(args)
     models = model_rows(args) if args.presets else []
     print(
@@ -266,12 +280,16 @@ def main(argv=None) -> int:
     )
     print("| --- | --- | --- |" + (" --- |" if args.workers else ""))
     for name, size, rate, mp in rows:
-        print(f"| {name} | {size} | {rate:.0f} |" + (f" {mp:.0f} |" if args.workers else ""))
+        extra = (f" {mp:.0f} |" if mp is not None else " - |") if args.workers else ""
+        print(f"| {name} | {size} | {rate:.0f} |" + extra)
     if built is not None:
         from hmt_jax.data.synthetic import CONFIGS
 
         n = CONFIGS[args.time_build].num_images
-        print(f"\nbuild synthetic_grasp/{args.time_build} ({n} scenes): {built:.1f} s")
+        print(
+            f"\nbuild synthetic_grasp/{args.time_build} ({n} scenes): {built[0]:.1f} s wall, "
+            f"{built[1]:.1f} s CPU ({built[1] / (os.cpu_count() or 1):.1f} s per core)"
+        )
     for preset, rate in models:
         slowest = min(r for _, _, r, _ in rows) if rows else float("nan")
         print(

@@ -114,7 +114,8 @@ class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
         sc = self.builder_config.scenes
         workers = _workers(sc.num_images)
         if workers:
-            ctx = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
+            # Not fork: a forked OpenCV thread pool can hang in the child.
+            ctx = multiprocessing.get_context("spawn")
             pool = ctx.Pool(workers, initializer=_init_worker, initargs=(sc,))
             results = pool.imap(_render, range(sc.num_images), chunksize=8)
         else:

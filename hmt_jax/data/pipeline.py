@@ -31,6 +31,7 @@ from typing import Any
 
 import grain
 import numpy as np
+import tensorflow_datasets as tfds
 
 from hmt_jax.data import builders, splits, transforms
 from hmt_jax.grasp.targets import training_targets
@@ -247,6 +248,21 @@ class GraspTask:
             yield pad_batch(batch, -(-len(batch["index"]) // pad_to_multiple) * pad_to_multiple)
 
 
+# What the transforms read; other image / tensor features are left undecoded.
+PIPELINE_FEATURES = ("rgb", "depth", "grasps", "image_id")
+
+
+def pipeline_source(builder, split: str = builders.DEFAULT_SPLIT):
+    """The builder's data source, decoding only :data:`PIPELINE_FEATURES` (masks and the
+    like stay encoded bytes: a Jacquard mask alone costs ~10 ms to decode at 1024 px)."""
+    skip = {
+        k: tfds.decode.SkipDecoding()
+        for k, f in builder.info.features.items()
+        if k not in PIPELINE_FEATURES and isinstance(f, tfds.features.Image | tfds.features.Tensor)
+    }
+    return builder.as_data_source(split=split, decoders=skip)
+
+
 def default_data_dir(workdir: str | Path | None = None) -> Path:
     """Where datasets are built when no ``data_dir`` is given: ``workdir/../tfds``."""
     if workdir is not None:
@@ -305,7 +321,7 @@ def make_task(config=None, *, workdir: str | Path | None = None, **overrides) ->
     protocol = transforms.PROTOCOLS[name].with_size(cfg["image_size"])
     return GraspTask(
         name=name,
-        source=builder.as_data_source(split=builders.DEFAULT_SPLIT),
+        source=pipeline_source(builder),
         train_indices=train,
         val_indices=val,
         protocol=protocol,
