@@ -6,6 +6,8 @@ interpreter is slow; here the XLA implementations get the full sweep.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -81,9 +83,10 @@ def _impl_fn(name, chunk):
     return IMPLS[name]
 
 
-# bf16 on the two cases with every option on, to keep the suite short
+# bf16 on the case with every option on (and in test_bf16_is_close_to_float32_truth), to
+# keep the suite short
 DTYPED = [pytest.param(*p.values, jnp.float32, id=f"f32-{p.id}") for p in SWEEP] + [
-    pytest.param(*p.values, jnp.bfloat16, id=f"bf16-{p.id}") for p in SWEEP[1::2]
+    pytest.param(*SWEEP[1].values, jnp.bfloat16, id=f"bf16-{SWEEP[1].id}")
 ]
 
 
@@ -127,8 +130,9 @@ def test_bf16_is_close_to_float32_truth():
     a16 = {k: None if v is None else v.astype(jnp.bfloat16) for k, v in a.items()}
     a32 = {k: None if v is None else v.astype(jnp.float32) for k, v in a16.items()}
     for impl in XLA_IMPLS[1:]:
-        y16 = selective_scan(*(a16[k] for k in NAMES), True, impl=impl)
-        y32 = selective_scan(*(a32[k] for k in NAMES), True, impl=impl)
+        f = jax.jit(lambda *x, impl=impl: selective_scan(*x, True, impl=impl))
+        y16 = f(*(a16[k] for k in NAMES))
+        y32 = f(*(a32[k] for k in NAMES))
         # exactly one rounding of the float32 result: within half a bf16 ulp (2^-9)
         rel = np.abs(np.asarray(y16, np.float32) - np.asarray(y32)) / np.maximum(
             np.abs(np.asarray(y32)), 1e-30
@@ -149,22 +153,25 @@ def test_long_sequence_default_chunks():
 
 
 def test_jit_vmap_grad():
+    """jit(vmap(value_and_grad)) over a leading axis of two problems matches the reference
+    run on each problem alone (custom_vjp rules and scans under vmap)."""
     a = make_inputs(7, 2, 4, 3, 9, 2, with_d=True, with_z=True, with_bias=True)
-    stack = {k: jnp.stack([v, 2 * v]) for k, v in a.items()}  # a leading vmapped axis
+    stack = {k: jnp.stack([v, 2 * v]) for k, v in a.items()}
+
+    def loss(fn, *args):
+        return jnp.sum(fn(*args, True) ** 2)
+
+    want = []
+    for scale in (1, 2):
+        args = [scale * a[k] for k in NAMES]
+        want.append(jax.value_and_grad(functools.partial(loss, IMPLS["reference"]), (0, 2))(*args))
     for impl in XLA_IMPLS[1:]:
-
-        def f(*args, impl=impl):
-            return selective_scan(*args, True, impl=impl)
-
-        ref = jnp.stack([f(*(a[k] for k in NAMES)), f(*(2 * a[k] for k in NAMES))])  # (2, B, D, L)
-        got = jax.jit(jax.vmap(f))(*(stack[k] for k in NAMES))
-        assert scale_error(got, ref) <= TOL_F32, impl
-        # grad of a scalar through jit and vmap matches the per-example grads summed
-        loss = lambda *args, f=f: jnp.sum(jax.vmap(f)(*args) ** 2)  # noqa: E731
-        g = jax.jit(jax.grad(loss, argnums=(0, 2)))(*(stack[k] for k in NAMES))
-        want = value_and_grads(IMPLS["reference"], a, True, 2 * ref[0])[1]
-        assert scale_error(g[0][0], want["u"]) <= TOL_F32, impl
-        assert scale_error(g[1][0], want["A"]) <= TOL_F32, impl
+        f = jax.jit(jax.vmap(jax.value_and_grad(functools.partial(loss, IMPLS[impl]), (0, 2))))
+        vals, (du, dA) = f(*(stack[k] for k in NAMES))
+        for i, (v, (wu, wA)) in enumerate(want):
+            assert scale_error(vals[i], v) <= TOL_F32, impl
+            assert scale_error(du[i], wu) <= TOL_F32, impl
+            assert scale_error(dA[i], wA) <= TOL_F32, impl
 
 
 def _max_intermediate(jaxpr) -> int:

@@ -41,8 +41,12 @@ def run_impl(impl: str, arrays: dict, softplus: bool, cotangent):
             a.get("delta_bias"), softplus, impl=impl,
         )  # fmt: skip
 
-    out, vjp = jax.vjp(f, arrays)
-    (grads,) = vjp(jnp.asarray(cotangent, out.dtype))
+    @jax.jit  # one compile for forward and backward instead of op-by-op dispatch
+    def run(a, cot):
+        out, vjp = jax.vjp(f, a)
+        return out, vjp(cot.astype(out.dtype))[0]
+
+    out, grads = run(arrays, jnp.asarray(cotangent))
     return np.asarray(out), {k: np.asarray(v) for k, v in grads.items()}
 
 
