@@ -26,6 +26,18 @@ MIN_DISTANCE = 20
 THRESHOLD_ABS = 0.2
 
 
+def gaussian_weights(sigma: float, truncate: float = 4.0) -> np.ndarray:
+    """scipy's 1-D gaussian kernel (2r+1,) float64, r = int(truncate * sigma + 0.5), sum 1.
+
+    The same float64 values ``scipy.ndimage.gaussian_filter1d`` builds (tested), for the
+    twins that replay its arithmetic (``hmt_jax.grasp.fast``, ``hmt_jax.grasp_jax``).
+    """
+    radius = int(truncate * sigma + 0.5)
+    x = np.arange(-radius, radius + 1)
+    phi = np.exp(-0.5 / (sigma * sigma) * x**2)
+    return phi / phi.sum()
+
+
 def _smooth(x, sigma):
     # x (N, H, W) float32; sigma 0 on the batch axis: scipy skips that axis entirely.
     return ndimage.gaussian_filter(x, (0.0, sigma, sigma), mode="nearest", truncate=4.0)
@@ -82,10 +94,17 @@ def _candidates(q, min_distance, threshold_abs):
 def peak_positions(q, num_peaks=1, min_distance=MIN_DISTANCE, threshold_abs=THRESHOLD_ABS):
     """``peak_local_max`` of each image: q (N, H, W) -> (N, num_peaks, 2) int64, -1 padded."""
     q = np.asarray(q)
-    n = len(q)
     mask = _candidates(q, min_distance, threshold_abs)
     img, rr, cc = np.nonzero(mask)  # image-major, row-major inside an image
-    vals = q[img, rr, cc]
+    return spaced_peaks(img, rr, cc, q[img, rr, cc], len(q), num_peaks, min_distance)
+
+
+def spaced_peaks(img, rr, cc, vals, n, num_peaks=1, min_distance=MIN_DISTANCE):
+    """skimage's ``ensure_spacing`` on candidate lists -> (n, num_peaks, 2) int64, -1 padded.
+
+    img, rr, cc, vals (P,): candidates in image-major, row-major order (as ``np.nonzero``
+    lists them) with their values; ranked by value, ties in that order.
+    """
     order = np.lexsort((-vals, img))  # by image, then value descending; ties keep row-major
     img, rr, cc = img[order], rr[order], cc[order]
     counts = np.bincount(img, minlength=n)
