@@ -1,8 +1,10 @@
 """Speed of the batched grasp evaluator against a plain per-pair loop over skimage.draw.polygon.
 
-    python benchmarks/eval_bench.py            # 1000 cases, Cornell-sized run, ~30 s
-    python benchmarks/eval_bench.py --quick    # 200 cases, for a smoke test
-    python benchmarks/eval_bench.py --modes    # raster vs polygon IoU on the fixtures only
+    python benchmarks/eval_bench.py              # 1000 cases + the Cornell-sized pipeline, ~2 min
+    python benchmarks/eval_bench.py --quick      # 200 cases, for a smoke test
+    python benchmarks/eval_bench.py --modes      # raster vs polygon IoU on the fixtures only
+    python benchmarks/eval_bench.py --pipeline   # only the 885-image pipeline
+    python benchmarks/eval_bench.py --agreement  # in-graph (grasp_jax) peaks vs the evaluator's
 
 Cases are Cornell-like at the 224 px evaluation frame: an object with 5-13 (mean 9) ground-
 truth rectangles with integer corners (Cornell's are rounded), and one top-1 detection
@@ -14,6 +16,16 @@ The loop is our own code of the reference algorithm (``GraspRectangle.iou``: ang
 two ``skimage.draw.polygon`` calls, a canvas sized by the larger maxima). Timings are medians
 of repeated runs after a warm-up, in one process, so the ratio is what to compare; numpy and
 skimage are single-threaded here.
+
+The pipeline part times a whole Cornell-sized evaluation, raw network maps to success flags:
+post-processing, top-1 peaks and matching for 885 synthetic 224 x 224 output maps (1-4
+gaussian grasp blobs of 5-25 px on a 0.03-noise background, as a trained network's; in
+batches of 32 as an evaluation loop gets them), three ways that must agree bit for bit
+(checked before timing): the reference's algorithm (``post_process`` + ``detect_grasps``:
+three scipy gaussians and a 41 x 41 maximum filter per map), ``grasp.fast.detect_grasps_raw``
+(scipy's q, numpy), and ``grasp_jax.detect_grasps_exact`` (float32 XLA q, certified). Wall
+and CPU (process) seconds are both printed: the machine is shared, and CPU time is what a
+quiet machine would take. ``--noise`` uses white-noise maps (an untrained network) instead.
 """
 
 from __future__ import annotations
@@ -32,6 +44,8 @@ from hmt_jax.grasp.geometry import grasp_to_points, rect_angle
 from hmt_jax.grasp.iou import rect_iou
 from hmt_jax.grasp.match import detection_points, match_grasps
 from hmt_jax.grasp.postprocess import detect_grasps, post_process
+
+CHUNK = 32  # maps per evaluation batch
 
 
 def make_cases(n: int, seed: int, size: int = 224, m_max: int = 13):
@@ -152,6 +166,139 @@ def timed(fn, repeats):
     return statistics.median(ts)
 
 
+def timed_cpu(fn, repeats):
+    """-> (median wall s, median process CPU s) after a warm-up."""
+    fn()
+    wall, cpu = [], []
+    for _ in range(repeats):
+        t, c = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return statistics.median(wall), statistics.median(cpu)
+
+
+def make_maps(n: int, seed: int, size: int = 224, noise: bool = False) -> np.ndarray:
+    """n synthetic network outputs (n, 4, size, size) float32 [pos, cos 2a, sin 2a, width/150].
+
+    pos: 1-4 gaussian blobs (peak 0.4-1.2, sigma 5-25 px) plus N(0, 0.03) pixel noise, like a
+    trained network's (the reference fixture's maps: 12-25% of pixels above 0.2, 0-11 local
+    maxima); angle and width follow the blobs. ``noise``: N(0, 1) everywhere (untrained).
+    """
+    rng = np.random.default_rng(seed)
+    if noise:
+        return rng.standard_normal((n, 4, size, size), np.float32)
+    ax = np.arange(size, dtype=np.float32)
+    raw = np.empty((n, 4, size, size), np.float32)
+    for i in range(n):
+        k = int(rng.integers(1, 5))
+        cy, cx = rng.uniform(30, size - 30, (2, k, 1)).astype(np.float32)
+        sy, sx = rng.uniform(5, 25, (2, k, 1)).astype(np.float32)
+        gy = np.exp(-0.5 * ((ax - cy) / sy) ** 2)  # (k, size): separable blobs
+        gx = np.exp(-0.5 * ((ax - cx) / sx) ** 2)
+        amp, theta, wid = (
+            rng.uniform(lo, hi, k).astype(np.float32)
+            for lo, hi in ((0.4, 1.2), (-np.pi / 2, np.pi / 2), (0.1, 0.4))
+        )
+        total = gy.T @ gx  # (S, S) sum of the blobs
+        raw[i, 0] = (gy.T * amp) @ gx + 0.03 * rng.standard_normal((size, size), np.float32)
+        ang = ((gy.T * theta) @ gx) / (total + 1e-3)
+        raw[i, 1], raw[i, 2] = np.cos(2 * ang), np.sin(2 * ang)
+        raw[i, 3] = (gy.T * wid) @ gx
+    return raw
+
+
+def _batches(n):
+    return [slice(i, min(i + CHUNK, n)) for i in range(0, n, CHUNK)]
+
+
+def pipeline(args):
+    """Raw maps -> detections -> success for a Cornell-sized evaluation, three ways."""
+    from hmt_jax import grasp_jax
+    from hmt_jax.grasp.fast import detect_grasps_raw
+
+    n = args.images
+    raw = make_maps(n, args.seed + 2, noise=args.noise)
+    _, gt, count = make_cases(n, args.seed + 1)
+    ways = {
+        "reference (post_process + detect_grasps)": lambda r: detect_grasps(*post_process(r), 1),
+        "grasp.fast.detect_grasps_raw (numpy)": lambda r: detect_grasps_raw(r, 1),
+        "grasp_jax.detect_grasps_exact (XLA q)": lambda r: grasp_jax.detect_grasps_exact(r, 1),
+    }
+
+    def run(detect):
+        succ = []
+        for sl in _batches(n):
+            det = detect(raw[sl])
+            succ.append(match_grasps(det, None, gt[sl], count[sl])[1])
+        return np.concatenate(succ)
+
+    outs = {name: np.concatenate([d(raw[sl]) for sl in _batches(n)]) for name, d in ways.items()}
+    ref = next(iter(outs.values()))
+    same = {name: np.array_equal(o, ref, equal_nan=True) for name, o in outs.items()}
+    why = _recomputed(raw, 1)
+    kind = "white-noise" if args.noise else "synthetic"
+    print(
+        f"pipeline: {n} {kind} 224x224 maps in batches of {CHUNK}, {count.mean():.1f} ground "
+        f"truths each, top-1; detections bit-identical to the reference: {same}; images "
+        f"with a peak {np.mean(~np.isnan(ref[:, 0, 0])):.3f}; maps recomputed with scipy by "
+        f"the certified path: {why}"
+    )
+    if not all(same.values()):
+        raise SystemExit("a fast path disagrees with the reference; timings not reported")
+    base = None
+    for name, detect in ways.items():
+        reps = 1 if name.startswith("reference") else args.repeats
+        wall, cpu = timed_cpu(lambda d=detect: run(d), reps)
+        base = base or wall
+        print(f"  {name:42s} wall {wall:6.2f} s  cpu {cpu:6.2f} s  {base / wall:5.1f}x")
+
+
+def _recomputed(raw, k):
+    """Why grasp_jax.detect_grasps_exact recomputed maps densely: counts over all batches."""
+    from hmt_jax import grasp_jax
+
+    why = {"close": 0, "crowded": 0, "nonfinite": 0}
+    for sl in _batches(len(raw)):
+        st = {}
+        grasp_jax.detect_grasps_exact(raw[sl], k, stats=st)
+        for key in why:
+            why[key] += st[key]
+    return why
+
+
+def _moved(got, want):
+    """Images whose peak positions (NaN rows included) differ: got, want (N, k, 5)."""
+    a, b = got[..., :2], want[..., :2]
+    return int(np.sum(~np.all((a == b) | (np.isnan(a) & np.isnan(b)), axis=(1, 2))))
+
+
+def agreement(args):
+    """How often the in-graph float32 path (exports) picks other peaks than the evaluator."""
+    import jax
+
+    from hmt_jax import grasp_jax
+
+    @jax.jit
+    def in_graph(pred):
+        q, a, w = grasp_jax.post_process(pred)
+        return grasp_jax.detect_grasps(q, a, w, 1), grasp_jax.detect_grasps(q, a, w, 5)
+
+    raw = make_maps(args.images, args.seed + 2, noise=args.noise)
+    diff1 = diff5 = 0
+    for sl in tqdm(_batches(len(raw)), desc="agreement", leave=False):
+        q, a, w = post_process(raw[sl])
+        g1, g5 = (np.asarray(g) for g in in_graph(np.moveaxis(raw[sl], 1, -1)))
+        r1, r5 = detect_grasps(q, a, w, 1), detect_grasps(q, a, w, 5)
+        diff1 += _moved(g1, r1)
+        diff5 += _moved(g5, r5)
+    print(
+        f"in-graph grasp_jax vs numpy evaluator on {len(raw)} maps: top-1 positions differ in "
+        f"{diff1}, top-5 in {diff5}; maps where a comparison is closer than the float32 bound "
+        f"(top-5): {_recomputed(raw, 5)['close']}"
+    )
+
+
 def cpu_model() -> str:
     try:
         with open("/proc/cpuinfo") as f:
@@ -172,9 +319,19 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="200 cases, 1 loop run")
     ap.add_argument("--modes", action="store_true", help="only compare raster/polygon IoU")
+    ap.add_argument("--pipeline", action="store_true", help="only the 885-image pipeline")
+    ap.add_argument("--agreement", action="store_true", help="only in-graph vs numpy peaks")
+    ap.add_argument("--noise", action="store_true", help="white-noise maps in the pipeline")
     args = ap.parse_args(argv)
     if args.modes:
         compare_modes()
+        return
+    if args.agreement:
+        agreement(args)
+        return
+    if args.pipeline:
+        print(f"CPU: {cpu_model()}; numpy {np.__version__}")
+        pipeline(args)
         return
     if args.quick:
         args.cases, args.loop_repeats = 200, 1
@@ -206,19 +363,7 @@ def main(argv=None):
         f"Cornell-sized evaluation ({args.images} images, {count.mean():.1f} ground-truth "
         f"rectangles each, top-1): matching {t_match * 1e3:.1f} ms"
     )
-    # Post-processing the network's maps for the same number of images (random maps), in
-    # batches of 32 as an evaluation loop would get them.
-    rng = np.random.default_rng(args.seed)
-    batch = 32
-    raw = rng.normal(0, 1, (batch, 4, 224, 224)).astype(np.float32)
-    q, a, w = post_process(raw)
-    n_batches = -(-args.images // batch)
-    t_pp = timed(lambda: post_process(raw), 3) * n_batches
-    t_peaks = timed(lambda: detect_grasps(q, a, w, num_peaks=1), 3) * n_batches
-    print(
-        f"  + post_process of {n_batches * batch} 224x224 maps {t_pp * 1e3:.0f} ms, "
-        f"detect_grasps {t_peaks * 1e3:.0f} ms"
-    )
+    pipeline(args)
 
 
 if __name__ == "__main__":

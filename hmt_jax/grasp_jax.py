@@ -285,8 +285,9 @@ def quality_candidates(pos: jax.Array):
 
 
 def _approx_quality(pos: np.ndarray):
-    q, maybe, eps = quality_candidates(jnp.asarray(pos))
-    return np.asarray(q), np.asarray(maybe), np.asarray(eps, np.float64)
+    q, maybe, eps = quality_candidates(pos)  # numpy straight in: jnp.asarray copies op by op
+    # np.asarray(x, float64) would convert op by op in JAX first; convert in numpy instead.
+    return np.asarray(q), np.asarray(maybe), np.asarray(eps).astype(np.float64)
 
 
 def detect_grasps_exact(raw, num_peaks: int = 1, *, stats: dict | None = None) -> np.ndarray:

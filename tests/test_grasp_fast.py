@@ -74,7 +74,7 @@ def _hard_raw(rng, n=10, size=72):
     raw[0, 0] = 0.0
     raw[0, 0, 20:50, 20:50] = 0.9  # a plateau: exact ties in q
     raw[1, 0] = raw[1, 0][:, ::-1] + raw[1, 0]  # mirror-symmetric: tied maxima
-    raw[2, 0, 40, 36] = raw[2, 0, 40, 35] = 2.0  # two tied pixels on top of a blob
+    raw[2, 0, 40, 36] = raw[2, 0, 40, 35] = 2.0  # two equal pixels on top of a blob: near tie
     raw[3, 0, 30, 30] = np.nan  # non-finite: the dense path's semantics, whatever they are
     raw[4, 0] = 0.1  # nothing above threshold
     raw[5, 0] = rng.normal(0.3, 1.0, (size, size))  # noise: many possible maxima
@@ -90,7 +90,9 @@ def test_hard_maps_bit_identical(path, k):
     stats = {}
     got = fast.detect_grasps_raw(raw, k, approx=approx, stats=stats)
     np.testing.assert_array_equal(got, _slow(raw, k))
-    assert stats["recomputed"] >= 3  # plateau, ties, NaN at least went the dense way
+    # The NaN map, the plateau and constant maps (too many possible maxima), the mirror ties.
+    assert stats["nonfinite"] == 1 and stats["crowded"] >= 2 and stats["close"] >= 1
+    assert stats["recomputed"] == stats["nonfinite"] + stats["crowded"] + stats["close"]
     assert np.isnan(got[4]).all() and np.isnan(got[6]).all()
 
 

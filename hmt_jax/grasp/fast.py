@@ -36,6 +36,7 @@ from hmt_jax.grasp.postprocess import (
     WIDTH_SCALE,
     _smooth,
     gaussian_weights,
+    nonzero3,
     peak_positions,
     spaced_peaks,
 )
@@ -118,7 +119,9 @@ def _window_max_without_centre(q, img, rows, cols, d):
     return out
 
 
-def certified_peaks(q, maybe, eps, num_peaks=1, *, exact_q: Callable[[np.ndarray], np.ndarray]):
+def certified_peaks(
+    q, maybe, eps, num_peaks=1, *, exact_q: Callable[[np.ndarray], np.ndarray], stats=None
+):
     """``peak_local_max`` peaks of the exact quality map, decided from an approximate one.
 
     Args:
@@ -129,6 +132,10 @@ def certified_peaks(q, maybe, eps, num_peaks=1, *, exact_q: Callable[[np.ndarray
       exact_q: image indices (K,) -> their exact quality maps (K, H, W), for the images the
         bound cannot decide.
 
+      stats: optional dict, receives why images were recomputed: ``nonfinite`` (NaN/inf eps),
+        ``crowded`` (more than MAX_POINTS possible maxima), ``close`` (a comparison within the
+        margin).
+
     Returns:
       (peaks (N, num_peaks, 2) int64 -1 padded, recomputed (K,) indices of the images redone).
     """
@@ -136,8 +143,10 @@ def certified_peaks(q, maybe, eps, num_peaks=1, *, exact_q: Callable[[np.ndarray
     d = MIN_DISTANCE
     eps = np.asarray(eps, np.float64)
     thr = float(np.float32(THRESHOLD_ABS))  # numpy compares float32 maps with float32(0.2)
-    img, rr, cc = np.nonzero(maybe)
-    undecided = ~np.isfinite(eps) | (np.bincount(img, minlength=n) > MAX_POINTS)
+    img, rr, cc = nonzero3(maybe)
+    nonfinite = ~np.isfinite(eps)
+    crowded = ~nonfinite & (np.bincount(img, minlength=n) > MAX_POINTS)
+    undecided = nonfinite | crowded
     keep = ~undecided[img]
     img, rr, cc = img[keep], rr[keep], cc[keep]
     v = q[img, rr, cc].astype(np.float64)
@@ -155,6 +164,12 @@ def certified_peaks(q, maybe, eps, num_peaks=1, *, exact_q: Callable[[np.ndarray
     keep = ~undecided[img]
     peaks = spaced_peaks(img[keep], rr[keep], cc[keep], v[keep], n, num_peaks, d)
     redo = np.flatnonzero(undecided)
+    if stats is not None:
+        stats.update(
+            nonfinite=int(nonfinite.sum()),
+            crowded=int(crowded.sum()),
+            close=len(redo) - int(nonfinite.sum()) - int(crowded.sum()),
+        )
     if len(redo):
         peaks[redo] = peak_positions(exact_q(redo), num_peaks)
     return peaks, redo
@@ -216,8 +231,8 @@ def detect_grasps_raw(raw, num_peaks=1, *, approx: Approx | None = None, stats=N
     Args:
       approx: pos (N, H, W) float32 -> (q, maybe, eps) as :func:`certified_peaks` takes them;
         None: scipy's q, eps 0 (numpy only).
-      stats: optional dict, filled with ``images``, ``recomputed`` (images done densely) and
-        ``points`` (pixels whose window was searched).
+      stats: optional dict, filled with ``images``, ``recomputed`` (images done densely, and
+        why: ``nonfinite``, ``crowded``, ``close``) and ``points`` (possible maxima).
     """
     raw = np.asarray(raw)
     if raw.ndim != 4 or raw.shape[1] != 4:
@@ -229,12 +244,13 @@ def detect_grasps_raw(raw, num_peaks=1, *, approx: Approx | None = None, stats=N
     raw = raw.astype(np.float32, copy=False)
     pos = np.ascontiguousarray(raw[:, 0])  # (N, H, W)
     q, maybe, eps = (approx or _numpy_quality)(pos)
+    why = {}
     peaks, redo = certified_peaks(
-        q, maybe, eps, num_peaks, exact_q=lambda idx: _smooth(pos[idx], 2.0)
+        q, maybe, eps, num_peaks, exact_q=lambda idx: _smooth(pos[idx], 2.0), stats=why
     )
     _check_bound(pos, q, np.asarray(eps, np.float64), peaks, redo)
     if stats is not None:
-        stats.update(images=len(raw), recomputed=len(redo), points=int(np.count_nonzero(maybe)))
+        stats.update(why, images=len(raw), recomputed=len(redo), points=int(maybe.sum()))
     return grasp_rows(raw, peaks)
 
 

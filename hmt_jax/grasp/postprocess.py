@@ -18,6 +18,8 @@ quality map is bit-identical to the reference's. Peaks follow skimage 0.26
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from scipy import ndimage
 
@@ -26,6 +28,7 @@ MIN_DISTANCE = 20
 THRESHOLD_ABS = 0.2
 
 
+@functools.cache
 def gaussian_weights(sigma: float, truncate: float = 4.0) -> np.ndarray:
     """scipy's 1-D gaussian kernel (2r+1,) float64, r = int(truncate * sigma + 0.5), sum 1.
 
@@ -35,7 +38,9 @@ def gaussian_weights(sigma: float, truncate: float = 4.0) -> np.ndarray:
     radius = int(truncate * sigma + 0.5)
     x = np.arange(-radius, radius + 1)
     phi = np.exp(-0.5 / (sigma * sigma) * x**2)
-    return phi / phi.sum()
+    w = phi / phi.sum()
+    w.flags.writeable = False  # cached: shared by every caller
+    return w
 
 
 def _smooth(x, sigma):
@@ -91,11 +96,21 @@ def _candidates(q, min_distance, threshold_abs):
     return mask
 
 
+def nonzero3(mask):
+    """``np.nonzero`` of a (N, H, W) bool array: image-major, row-major inside an image.
+
+    Through ``np.flatnonzero``, which is ~20x faster than ``np.nonzero`` on 3-D masks."""
+    _, h, w = mask.shape
+    img, rest = np.divmod(np.flatnonzero(mask), h * w)
+    rr, cc = np.divmod(rest, w)
+    return img, rr, cc
+
+
 def peak_positions(q, num_peaks=1, min_distance=MIN_DISTANCE, threshold_abs=THRESHOLD_ABS):
     """``peak_local_max`` of each image: q (N, H, W) -> (N, num_peaks, 2) int64, -1 padded."""
     q = np.asarray(q)
     mask = _candidates(q, min_distance, threshold_abs)
-    img, rr, cc = np.nonzero(mask)  # image-major, row-major inside an image
+    img, rr, cc = nonzero3(mask)
     return spaced_peaks(img, rr, cc, q[img, rr, cc], len(q), num_peaks, min_distance)
 
 
