@@ -294,8 +294,8 @@ def agreement(args):
         diff5 += _moved(g5, r5)
     print(
         f"in-graph grasp_jax vs numpy evaluator on {len(raw)} maps: top-1 positions differ in "
-        f"{diff1}, top-5 in {diff5}; maps where a comparison is closer than the float32 bound "
-        f"(top-5): {_recomputed(raw, 5)['close']}"
+        f"{diff1}, top-5 in {diff5}; maps the float32 bound cannot decide (top-5; 'close': a "
+        f"comparison within the bound, 'crowded': > 32 possible maxima): {_recomputed(raw, 5)}"
     )
 
 

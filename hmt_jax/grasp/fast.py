@@ -244,10 +244,10 @@ def detect_grasps_raw(raw, num_peaks=1, *, approx: Approx | None = None, stats=N
     raw = raw.astype(np.float32, copy=False)
     pos = np.ascontiguousarray(raw[:, 0])  # (N, H, W)
     q, maybe, eps = (approx or _numpy_quality)(pos)
+    # scipy's own q needs no recomputing; an approximation's does, for the undecided maps.
+    exact_q = (lambda idx: q[idx]) if approx is None else (lambda idx: _smooth(pos[idx], 2.0))
     why = {}
-    peaks, redo = certified_peaks(
-        q, maybe, eps, num_peaks, exact_q=lambda idx: _smooth(pos[idx], 2.0), stats=why
-    )
+    peaks, redo = certified_peaks(q, maybe, eps, num_peaks, exact_q=exact_q, stats=why)
     _check_bound(pos, q, np.asarray(eps, np.float64), peaks, redo)
     if stats is not None:
         stats.update(why, images=len(raw), recomputed=len(redo), points=int(maybe.sum()))
