@@ -209,9 +209,14 @@ def test_export_with_symbolic_batch(fixture):
     pred = np.moveaxis(fixture["raw"][:5], 1, -1)
     direct = jax.jit(_infer)(pred)
     for n in (1, 5):  # two batch sizes through the same artifact
-        out = call(pred[:n])
-        for k in direct:
-            np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(direct[k])[:n])
+        out = {k: np.asarray(v) for k, v in call(pred[:n]).items()}
+        want = {k: np.asarray(v)[:n] for k, v in direct.items()}
+        # Same graph, compiled again from the serialized module: XLA may fuse differently
+        # (FMA), so the float values get the maps' tolerance; positions must not move.
+        scale = _scale(pred[:n, ..., 0])
+        assert (np.abs(out["q"] - want["q"]) <= MAP_TOL * scale).all()
+        np.testing.assert_array_equal(out["grasps"][..., :2], want["grasps"][..., :2])
+        np.testing.assert_allclose(out["corners"], want["corners"], rtol=0, atol=1e-3)
     np.testing.assert_array_equal(
         np.asarray(direct["grasps"])[..., :2], fixture["peaks_5"][:5, :3, :2]
     )
