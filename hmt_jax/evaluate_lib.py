@@ -83,13 +83,13 @@ def measure_latency(model, config: Config, repeats: int = 20, warmup: int = 3) -
 def _figures(model, config, data, n: int, out_dir: Path) -> list[str]:
     paths = []
     fwd = nnx.jit(lambda m, x: m(x))
-    for batch in data.eval_batches(pad_to_multiple=1):
+    for batch in data.eval_batches(pad_to_multiple=config.eval_batch_size):
         pred = np.asarray(fwd(model, batch["image"]))
         q, angle, width = maps_from_prediction(pred)
         from hmt_jax.grasp.postprocess import detect_grasps
 
         det = detect_grasps(q, angle, width, num_peaks=config.num_grasps)
-        for i in range(len(pred)):
+        for i in np.flatnonzero(batch["valid"]):
             if len(paths) >= n:
                 return paths
             d = det[i][~np.isnan(det[i, :, 0])]
@@ -147,7 +147,7 @@ def evaluate(
         with tqdm(total=data.val_size, desc=f"evaluate fold {fold}", unit="img") as bar:
             result = evaluate_batches(
                 lambda x, fwd=fwd, model=model: fwd(model, x),
-                data.eval_batches(pad_to_multiple=1),
+                data.eval_batches(pad_to_multiple=config.eval_batch_size),
                 num_grasps=config.num_grasps,
                 iou_mode=config.iou_mode,
                 iou_threshold=config.iou_threshold,

@@ -16,7 +16,8 @@ import jax
 import numpy as np
 
 from hmt_jax.grasp.match import match_grasps
-from hmt_jax.grasp.postprocess import detect_grasps, post_process
+from hmt_jax.grasp.postprocess import post_process
+from hmt_jax.grasp_jax import detect_grasps_exact
 
 
 @dataclasses.dataclass
@@ -60,8 +61,10 @@ def score_predictions(
     iou_threshold: float = 0.25,
 ):
     """pred (B, H, W, 4), gt_points (B, M, 4, 2), gt_count (B,) -> (success, max_iou, grasps)."""
-    q, angle, width = maps_from_prediction(pred)
-    grasps = detect_grasps(q, angle, width, num_peaks=num_grasps)  # (B, k, 5)
+    # Equal to post_process + detect_grasps of the reference, computed without smoothing the
+    # whole angle and width maps (docs/evaluation.md, "Fast evaluation").
+    raw = np.moveaxis(np.asarray(pred, np.float32), -1, 1)  # (B, 4, H, W)
+    grasps = detect_grasps_exact(raw, num_grasps)  # (B, k, 5)
     det_count = np.sum(~np.isnan(grasps[..., 0]), axis=-1)
     max_iou, success = match_grasps(
         grasps, det_count, gt_points, gt_count, threshold=iou_threshold, mode=iou_mode

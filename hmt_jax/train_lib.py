@@ -18,6 +18,9 @@ import dataclasses
 import json
 import logging
 import math
+import os
+import signal
+import sys
 import time
 from pathlib import Path
 
@@ -164,11 +167,17 @@ def _evaluate(predict, state, mesh, data, config: Config) -> EvalResult:
 
     return evaluate_batches(
         predict_fn,
-        data.eval_batches(pad_to_multiple=len(mesh.devices)),
+        # Every batch padded to the full size: one compiled shape for the whole evaluation.
+        data.eval_batches(pad_to_multiple=_eval_batch(config, mesh)),
         num_grasps=config.num_grasps,
         iou_mode=config.iou_mode,
         iou_threshold=config.iou_threshold,
     )
+
+
+def _eval_batch(config: Config, mesh) -> int:
+    n = len(mesh.devices)
+    return -(-config.eval_batch_size // n) * n
 
 
 def _best_accuracy(workdir: Path) -> float | None:
@@ -231,7 +240,7 @@ def train_fold(config: Config, workdir: str | Path, data) -> dict:
         state, _, data_state = restore_checkpoint(latest, abstract)
         state = parallel.replicate(state, mesh)
         start_step = int(latest.latest_step())
-        log.info("resumed from step %d in %s", start_step, latest.directory)
+        tqdm.write(f"resumed from step {start_step} in {latest.directory}", file=sys.stderr)
 
     train_iter = data.train_iterator(num_epochs=config.epochs, seed=config.seed)
     if data_state is not None:
@@ -243,6 +252,8 @@ def train_fold(config: Config, workdir: str | Path, data) -> dict:
 
         writer = SummaryWriter(str(workdir / "tb"))
 
+    # Tests kill the run here (a real SIGKILL, no cleanup) to check that resuming is exact.
+    kill_at = int(os.environ.get("HMT_TEST_SIGKILL_AT_STEP", "0"))
     consecutive_bad = 0
     report = None
     step = start_step
@@ -296,6 +307,9 @@ def train_fold(config: Config, workdir: str | Path, data) -> dict:
             and not end_of_epoch
         ):
             save_model_checkpoint(latest, step, state, metadata, data_state=train_iter.get_state())
+        if step == kill_at:
+            latest.wait_until_finished()
+            os.kill(os.getpid(), signal.SIGKILL)
         if end_of_epoch:
             epoch = step // steps_per_epoch
             epoch_acc.seconds = time.perf_counter() - t_epoch

@@ -1,0 +1,274 @@
+"""The main job end to end on the tiny preset: train, resume, evaluate, export, predict.
+
+All runs use the 48-scene ``smoke`` config of the synthetic dataset, built once per session.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+
+from hmt_jax.config import Config
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    from hmt_jax.data import prepare
+
+    d = tmp_path_factory.mktemp("tfds")
+    prepare("synthetic_grasp", d, None, "smoke")
+    return d
+
+
+def _config(data_dir, **kw):
+    base = dict(
+        dataset_config="smoke",
+        data_dir=str(data_dir),
+        preset="tiny",
+        epochs=2,
+        batch_size=4,
+        eval_batch_size=8,
+        max_steps_per_epoch=3,
+        val_fraction=0.25,
+        scan_impl="fused",
+    )
+    base.update(kw)
+    return Config.for_dataset("synthetic_grasp", **base)
+
+
+def _final_params(workdir: Path):
+    mgr = ocp.CheckpointManager((workdir / "checkpoints").absolute())
+    step = mgr.latest_step()
+    restored = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+    return step, restored["state"]
+
+
+def _np(x):
+    if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+        x = jax.random.key_data(x)
+    return np.asarray(x)
+
+
+def _run_cli(args, env_extra=None, check=True):
+    env = {**os.environ, **(env_extra or {})}
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "train.py"), *args],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(f"train.py failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def test_train_resume_evaluate_export_predict(data_dir, tmp_path):
+    from hmt_jax.evaluate_lib import evaluate, load_model
+    from hmt_jax.export import export_model, inference_fn, load_exported
+    from hmt_jax.predict import GraspPredictor
+    from hmt_jax.train_lib import train_and_evaluate
+
+    cfg = _config(data_dir)
+    workdir = tmp_path / "run"
+    report = train_and_evaluate(cfg, workdir)
+    assert report["count"] == 12 and 0.0 <= report["accuracy"] <= 1.0
+    lines = (workdir / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["epoch"] for x in lines] == [1, 2]
+    assert all(np.isfinite(json.loads(x)["train_loss"]) for x in lines)
+    assert list((workdir / "tb").glob("events.out.tfevents.*"))
+    assert (workdir / "best").is_dir()
+    step, params = _final_params(workdir)
+    assert step == 6
+
+    # The same command again resumes at the end: no step is repeated, nothing changes.
+    again = train_and_evaluate(cfg, workdir)
+    assert len((workdir / "metrics.jsonl").read_text().splitlines()) == 2
+    assert again["step"] == 6
+    assert _final_params(workdir)[0] == 6
+
+    ev = evaluate(workdir, figures=2, out_dir=tmp_path / "eval")
+    assert ev["count"] == 12 and ev["folds"] == 1
+    assert ev["latency"]["median_ms"] > 0 and ev["latency"]["device"].startswith("cpu")
+    assert len(ev["figures"]) == 2 and all(Path(p).stat().st_size > 1000 for p in ev["figures"])
+    assert json.loads((tmp_path / "eval" / "eval_report.json").read_text())["count"] == 12
+
+    model, mcfg = load_model(workdir / "best")
+    out_path = export_model(model, mcfg, tmp_path / "model.hmt", num_grasps=3, platforms=("cpu",))
+    call, meta = load_exported(out_path)
+    assert meta["image_size"] == 64 and meta["in_channels"] == 4
+    x = jax.random.normal(jax.random.key(0), (3, 64, 64, 4))
+    live = jax.jit(inference_fn(model, 3))(x)
+    got = call(np.asarray(x))
+    # Same program, same device: the deserialized export computes what the live model does.
+    for k in ("q", "angle", "width"):
+        np.testing.assert_allclose(got[k], np.asarray(live[k]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(np.isnan(got["grasps"]), np.isnan(np.asarray(live["grasps"])))
+    with pytest.raises(ValueError, match=r"image must be \(B, 64, 64, 4\)"):
+        call(np.zeros((1, 32, 32, 4), np.float32))
+
+    predictor = GraspPredictor.from_export(out_path)
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    depth = 0.7 + 0.01 * rng.standard_normal((120, 160)).astype(np.float32)
+    g = predictor.predict(rgb=rgb, depth=depth)
+    assert len(g) <= 3
+    if len(g):  # any grasp lies inside the centred 120x120 crop of the 160-wide image
+        assert np.all((g.center[:, 0] >= 0) & (g.center[:, 0] < 120))
+        assert np.all((g.center[:, 1] >= 20) & (g.center[:, 1] < 140))
+
+
+def test_sigkill_mid_epoch_then_resume_equals_uninterrupted(data_dir, tmp_path):
+    args = [
+        "--dataset-config",
+        "smoke",
+        "--data-dir",
+        str(data_dir),
+        "--preset",
+        "tiny",
+        "--epochs",
+        "2",
+        "--batch-size",
+        "4",
+        "--max-steps-per-epoch",
+        "3",
+        "--checkpoint-every-steps",
+        "2",
+        "--scan-impl",
+        "fused",
+    ]
+    killed = tmp_path / "killed"
+    proc = _run_cli(
+        [*args, "--workdir", str(killed)], {"HMT_TEST_SIGKILL_AT_STEP": "2"}, check=False
+    )
+    assert proc.returncode == -9, proc.stderr[-2000:]  # SIGKILL, no cleanup ran
+    assert _final_params(killed)[0] == 2  # the mid-epoch checkpoint (epoch 1 has 3 steps)
+    resumed = _run_cli([*args, "--workdir", str(killed)])
+    assert "resumed from step 2" in resumed.stderr
+    straight = tmp_path / "straight"
+    _run_cli([*args, "--workdir", str(straight)])
+    step_a, a = _final_params(killed)
+    step_b, b = _final_params(straight)
+    assert step_a == step_b == 6
+    leaves_a, leaves_b = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert len(leaves_a) == len(leaves_b) > 10
+    for x, y in zip(leaves_a, leaves_b, strict=True):
+        # Same program on the same data in the same order: bit-identical on CPU.
+        np.testing.assert_array_equal(_np(x), _np(y))
+
+
+TWO_DEVICE_SCRIPT = r"""
+import jax, jax.numpy as jnp, numpy as np, optax
+from flax import nnx
+from hmt_jax import parallel
+from hmt_jax.config import Config
+from hmt_jax.train_lib import build_model, build_optimizer, make_train_step
+assert jax.device_count() == 2, jax.devices()
+cfg = Config(preset="tiny", batch_size=4, scan_impl="fused")
+rng = np.random.default_rng(0)
+batches = [{"image": rng.standard_normal((4, 64, 64, 4)).astype(np.float32),
+            "target": rng.uniform(-1, 1, (4, 64, 64, 4)).astype(np.float32)} for _ in range(3)]
+
+def run(n, make_opt):
+    mesh = parallel.make_mesh(jax.devices()[:n])
+    model = build_model(cfg, rngs=nnx.Rngs(0))
+    graphdef, state = nnx.split((model, make_opt(model)))
+    state = parallel.replicate(state, mesh)
+    step = jax.jit(make_train_step(graphdef))
+    losses = []
+    for b in batches:
+        state, out = step(state, parallel.shard_batch(b, mesh))
+        losses.append(float(out["loss"]))
+    merged = nnx.merge(graphdef, state)[0]
+    stats = [np.asarray(x) for x in jax.tree.leaves(nnx.state(merged, nnx.BatchStat))]
+    params = [np.asarray(x) for x in jax.tree.leaves(nnx.state(merged, nnx.Param))]
+    return np.array(losses), params, stats
+
+def worst(a, b, floor=1e-2):
+    # Largest difference relative to each leaf's scale, floored at 0.01 (the SGD step size):
+    # zero-initialised biases feeding a BatchNorm have an exactly-zero gradient, so their
+    # values are pure rounding noise of size ~1e-8 with no scale of their own.
+    return max(float(np.max(np.abs(x - y)) / max(np.max(np.abs(x)), floor)) for x, y in zip(a, b))
+
+# SGD: parameters are linear in the gradients, so they must agree to float32 reduction-order
+# noise (gradients over the sharded and the single-device batch agree to ~3e-5 of scale).
+sgd = lambda m: nnx.Optimizer(m, optax.sgd(1e-2), wrt=nnx.Param)  # noqa: E731
+(l1, p1, s1), (l2, p2, s2) = run(1, sgd), run(2, sgd)
+print("sgd losses", l1, l2, "params", worst(p1, p2), "bn", worst(s1, s2))
+np.testing.assert_allclose(l1, l2, rtol=1e-5)
+assert worst(s1, s2) < 1e-4, ("BatchNorm statistics differ", worst(s1, s2))
+assert worst(p1, p2) < 1e-3, ("parameters differ", worst(p1, p2))
+# Adam (the training optimiser): its first update is lr * sign(g) elementwise, so parameters
+# whose exact gradient is zero (biases feeding a BatchNorm) move by +-lr on rounding noise in
+# either run; compare what matters, the losses of the first steps and BatchNorm statistics.
+adam = lambda m: build_optimizer(m, cfg)  # noqa: E731
+(l1, p1, s1), (l2, p2, s2) = run(1, adam), run(2, adam)
+print("adam losses", l1, l2, "bn", worst(s1, s2))
+np.testing.assert_allclose(l1[:2], l2[:2], rtol=1e-5)
+assert worst(s1, s2) < 1e-2, ("BatchNorm statistics differ", worst(s1, s2))
+print("OK")
+"""
+
+
+def test_two_devices_equal_one_device():
+    env = {
+        **os.environ,
+        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+        "JAX_PLATFORMS": "cpu",
+    }
+    proc = subprocess.run(
+        [sys.executable, "-c", TWO_DEVICE_SCRIPT],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert proc.returncode == 0 and "OK" in proc.stdout, proc.stdout + proc.stderr[-3000:]
+
+
+class _NaNTask:
+    """A task whose training images are NaN: every step is non-finite."""
+
+    train_size, val_size = 8, 4
+    split_report: dict = {}
+
+    def train_iterator(self, num_epochs=None, seed=0):
+        class It:
+            def __next__(self):
+                return {
+                    "image": np.full((4, 64, 64, 4), np.nan, np.float32),
+                    "target": np.zeros((4, 64, 64, 4), np.float32),
+                }
+
+            def get_state(self):
+                return {}
+
+            def set_state(self, s):
+                pass
+
+        return It()
+
+    def eval_batches(self, pad_to_multiple=1):
+        raise AssertionError("never reached")
+
+
+def test_nonfinite_steps_are_skipped_then_stop_the_run(tmp_path):
+    from hmt_jax.train_lib import NonFiniteLossError, train_fold
+
+    cfg = Config(
+        preset="tiny", batch_size=4, epochs=3, max_consecutive_nonfinite=2, scan_impl="fused"
+    )
+    with pytest.raises(NonFiniteLossError, match="2 consecutive non-finite losses"):
+        train_fold(cfg, tmp_path, _NaNTask())
