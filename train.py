@@ -23,7 +23,7 @@ def parse_args(argv=None) -> tuple[Config, str]:
     p.add_argument("--dataset", default="synthetic_grasp", choices=tuple(DATASET_DEFAULTS))
     p.add_argument("--dataset-config", help="TFDS builder config (e.g. jacquard: perfect|stereo)")
     p.add_argument("--manual-dir", help="folder holding the downloaded raw dataset")
-    p.add_argument("--data-dir", help="where built TFDS datasets are kept (default: ./tfds)")
+    p.add_argument("--data-dir", help="where built TFDS datasets are kept (default: <workdir>/../tfds)")
     p.add_argument("--modality", choices=MODALITIES)
     p.add_argument("--split", choices=SPLITS, help="image-wise or object-wise split")
     p.add_argument("--fold", type=int, help="train only this fold (0-based) of --folds")
