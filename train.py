@@ -23,7 +23,9 @@ def parse_args(argv=None) -> tuple[Config, str]:
     p.add_argument("--dataset", default="synthetic_grasp", choices=tuple(DATASET_DEFAULTS))
     p.add_argument("--dataset-config", help="TFDS builder config (e.g. jacquard: perfect|stereo)")
     p.add_argument("--manual-dir", help="folder holding the downloaded raw dataset")
-    p.add_argument("--data-dir", help="where built TFDS datasets are kept (default: <workdir>/../tfds)")
+    p.add_argument(
+        "--data-dir", help="where built TFDS datasets are kept (default: <workdir>/../tfds)"
+    )
     p.add_argument("--modality", choices=MODALITIES)
     p.add_argument("--split", choices=SPLITS, help="image-wise or object-wise split")
     p.add_argument("--fold", type=int, help="train only this fold (0-based) of --folds")
@@ -31,6 +33,19 @@ def parse_args(argv=None) -> tuple[Config, str]:
     p.add_argument("--model", choices=MODELS)
     p.add_argument("--preset", choices=("paper", "small", "tiny"))
     p.add_argument("--scan-impl", help="selective-scan implementation (default auto)")
+    for part, what in (
+        ("cnn", "the CNN encoder branch"),
+        ("transformer", "the Swin Transformer branch"),
+        ("mamba", "the Mamba (VSS) branch"),
+        ("skips", "the decoder's skip connections"),
+    ):
+        p.add_argument(
+            f"--no-{part}",
+            dest=f"use_{part}",
+            action="store_const",
+            const=False,
+            help=f"HMT ablation: without {what}",
+        )
     p.add_argument("--epochs", type=int)
     p.add_argument("--batch-size", type=int)
     p.add_argument("--lr", type=float)

@@ -40,6 +40,8 @@ MODALITY_CHANNELS = {"rgbd": 4, "rgb": 3, "d": 1}
 SPLITS = ("image", "object")
 MODELS = ("hmt", "grconvnet", "ggcnn2")
 IOU_MODES = ("raster", "polygon")
+# Config fields passed to HMTConfig unchanged (train.py: --no-cnn, --no-transformer, ...).
+ABLATIONS = ("use_cnn", "use_transformer", "use_mamba", "use_skips")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +62,12 @@ class Config:
     model: str = "hmt"
     preset: str = "small"
     scan_impl: str = "auto"
+    # HMT ablations (the paper's skip-connection and component tables; --model hmt only):
+    # False removes that encoder branch / the decoder's skip connections (HMTConfig).
+    use_cnn: bool = True
+    use_transformer: bool = True
+    use_mamba: bool = True
+    use_skips: bool = True
     # Optimisation.
     epochs: int = 6
     batch_size: int = 8
@@ -93,6 +101,12 @@ class Config:
             bad("model", self.model, MODELS)
         if self.iou_mode not in IOU_MODES:
             bad("iou_mode", self.iou_mode, IOU_MODES)
+        ablated = [name for name in ABLATIONS if not getattr(self, name)]
+        if ablated and self.model != "hmt":
+            flags = " ".join(f"--no-{name[4:]}" for name in ablated)
+            raise ValueError(f"{flags}: ablations apply to --model hmt only, not {self.model!r}")
+        if not (self.use_cnn or self.use_transformer or self.use_mamba):
+            raise ValueError("--no-cnn --no-transformer --no-mamba: keep at least one branch")
         if self.folds < 1:
             raise ValueError(f"--folds {self.folds}: must be >= 1")
         if self.fold is not None and not 0 <= self.fold < self.folds:

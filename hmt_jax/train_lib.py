@@ -56,6 +56,10 @@ def build_model(config: Config, *, rngs: nnx.Rngs) -> nnx.Module:
             in_channels=config.in_channels,
             image_size=config.image_size,
             scan_impl=config.scan_impl,
+            use_cnn=config.use_cnn,
+            use_transformer=config.use_transformer,
+            use_mamba=config.use_mamba,
+            use_skips=config.use_skips,
         )
         return HMT(mcfg, rngs=rngs)
     from hmt_jax.models.grconvnet import build_baseline
