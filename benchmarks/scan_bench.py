@@ -16,8 +16,10 @@ block_until_ready; ns per state update (B K d_inner N L); XLA's buffer assignmen
   all cores), ``exp_loop`` the same count of exps issued as a sequential scan issues them
   (one (B, K d, N) slab per loop step, one thread): the bound for any scan on XLA:CPU;
 * a naive PyTorch loop equal to mamba's ``selective_scan_ref`` (if torch is installed),
-  timed at L = --torch-length when that is smaller than the case's L and scaled linearly
-  in L (the loop is O(L) Python steps; the table says when it was scaled);
+  timed at L = --torch-length (196) when that is smaller than the case's L and scaled
+  linearly in L (the table says when it was scaled). The forward is O(L) Python steps;
+  its autograd backward grows faster than L (every ``deltaA[:, :, i]`` backward writes a
+  full-size gradient), so the linear scaling flatters torch;
 * on a GPU, a copy kernel's bandwidth, against the scan's minimal bytes (read u, delta,
   B, C; write y).
 
@@ -137,15 +139,27 @@ def cpu_name() -> str:
 
 
 def timeit(fn, *args, repeats: int, warmup: int = 1) -> float:
-    """Median seconds of fn(*args) after warm-up (compile + ``warmup`` runs)."""
-    for _ in range(warmup + 1):
-        jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(repeats):
+    """Median seconds of fn(*args) after warm-up (compile + ``warmup`` runs); at most 3
+    timed runs when one run takes over a second (the slow implementations)."""
+    jax.block_until_ready(fn(*args))  # compile
+    for _ in range(warmup):
         t = time.perf_counter()
         jax.block_until_ready(fn(*args))
+        if time.perf_counter() - t > 1.0:
+            repeats = min(repeats, 3)
+    ts, cs = [], []
+    for _ in range(repeats):
+        t, c = time.perf_counter(), time.process_time()
+        jax.block_until_ready(fn(*args))
         ts.append(time.perf_counter() - t)
+        cs.append(time.process_time() - c)
+    CPU_SECONDS[fn] = statistics.median(cs)
     return statistics.median(ts)
+
+
+# process CPU seconds of the last timeit of each function: on a shared machine the wall
+# time includes waiting for a core, the CPU time does not (XLA's threads all count)
+CPU_SECONDS: dict = {}
 
 
 def make_inputs(b: int, d: int, length: int, seed: int = 0):
@@ -189,10 +203,12 @@ def exp_rates(b: int, d: int, length: int, repeats: int) -> dict[str, float]:
 
         return jnp.sum(jax.lax.scan(step, jnp.zeros_like(A), delta)[0])
 
-    return {
+    out = {
         "exp_all": timeit(exp_all, delta, A, repeats=repeats),
         "exp_loop": timeit(exp_loop, delta, A, repeats=repeats),
     }
+    out["exp_all_cpu"], out["exp_loop_cpu"] = CPU_SECONDS[exp_all], CPU_SECONDS[exp_loop]
+    return out
 
 
 def copy_bandwidth(nbytes: int, repeats: int) -> float:
@@ -216,7 +232,7 @@ def main(argv=None) -> int:
     p.add_argument("--impls", nargs="+", default=list(IMPLS), choices=list(IMPLS))
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--quick", action="store_true", help="stage 1, batch 1, 3 repeats")
-    p.add_argument("--torch-length", type=int, default=784, help="L of the torch loop")
+    p.add_argument("--torch-length", type=int, default=196, help="L of the torch loop")
     p.add_argument("--no-torch", action="store_true")
     p.add_argument(
         "--max-gb", type=float, default=6.0,
@@ -258,6 +274,8 @@ def main(argv=None) -> int:
         case["updates"] = updates
         case["exp_all_ms"] = exp["exp_all"] * 1e3
         case["exp_loop_ms"] = exp["exp_loop"] * 1e3
+        case["exp_all_cpu_ms"] = exp["exp_all_cpu"] * 1e3
+        case["exp_loop_cpu_ms"] = exp["exp_loop_cpu"] * 1e3
         if not args.no_torch:
             tl = min(args.torch_length, length)
             tf, tb = torch_loop_times(b, d, tl, max(1, args.repeats // 2))
@@ -285,6 +303,8 @@ def main(argv=None) -> int:
             tf = timeit(fwd, *inp, repeats=reps)
             tb = timeit(fwd_bwd, inp, w, repeats=reps)
             row["fwd_ms"], row["fwd_bwd_ms"] = tf * 1e3, tb * 1e3
+            row["fwd_cpu_ms"] = CPU_SECONDS[fwd] * 1e3
+            row["fwd_bwd_cpu_ms"] = CPU_SECONDS[fwd_bwd] * 1e3
             row["fwd_ns_per_update"] = tf * 1e9 / updates
             row["fwd_bwd_ns_per_update"] = tb * 1e9 / updates
             row["fwd_over_exp_all"] = tf / exp["exp_all"]
@@ -327,7 +347,8 @@ def print_table(info, results):
             line = (
                 f"\nstage {r['stage']}: B={r['batch']} L={r['L']} K={r['K']} d={r['d_inner']} "
                 f"N={r['N']} ({r['updates'] / 1e6:.1f} M state updates); exp limit "
-                f"{r['exp_all_ms']:.1f} ms all cores, {r['exp_loop_ms']:.1f} ms per-step loop"
+                f"{r['exp_all_ms']:.1f} ms all cores, {r['exp_loop_ms']:.1f} ms per-step loop "
+                f"(cpu {r['exp_all_cpu_ms']:.1f} / {r['exp_loop_cpu_ms']:.1f} ms)"
             )
             if "torch_fwd_ms" in r:
                 scaled = f" (scaled from L={r['torch_L']})" if r["torch_L"] < r["L"] else ""
@@ -338,17 +359,19 @@ def print_table(info, results):
                 line += f"; copy {r['copy_GBps']:.0f} GB/s"
             print(line)
             print(
-                f"  {'impl':<12}{'fwd ms':>9}{'ns/upd':>8}{'x exp':>7}{'x loop':>7}"
-                f"{'f+b ms':>9}{'ns/upd':>8}{'f+b/f':>7}{'torch f':>8}{'torch fb':>9}"
-                f"{'mem f MB':>9}{'mem fb MB':>10}{'%copy':>7}"
+                f"  {'impl':<12}{'fwd ms':>9}{'cpu ms':>8}{'ns/upd':>8}{'x exp':>7}{'x loop':>7}"
+                f"{'f+b ms':>9}{'cpu ms':>8}{'ns/upd':>8}{'f+b/f':>7}{'torch f':>8}"
+                f"{'torch fb':>9}{'mem f MB':>9}{'mem fb MB':>10}{'%copy':>7}"
             )
         if "skipped" in r:
             print(f"  {r['impl']:<12}skipped: {r['skipped']}")
             continue
         print(
-            f"  {r['impl']:<12}{r['fwd_ms']:9.1f}{r['fwd_ns_per_update']:8.3f}"
+            f"  {r['impl']:<12}{r['fwd_ms']:9.1f}{r['fwd_cpu_ms']:8.1f}"
+            f"{r['fwd_ns_per_update']:8.3f}"
             f"{r['fwd_over_exp_all']:7.2f}{r['fwd_over_exp_loop']:7.2f}"
-            f"{r['fwd_bwd_ms']:9.1f}{r['fwd_bwd_ns_per_update']:8.3f}{r['bwd_ratio']:7.2f}"
+            f"{r['fwd_bwd_ms']:9.1f}{r['fwd_bwd_cpu_ms']:8.1f}{r['fwd_bwd_ns_per_update']:8.3f}"
+            f"{r['bwd_ratio']:7.2f}"
             f"{_f(r.get('torch_fwd_speedup'), '8.0f')}{_f(r.get('torch_fwd_bwd_speedup'), '9.0f')}"
             f"{_f(r.get('mem_fwd_MB'), '9.0f')}{_f(r.get('mem_fwd_bwd_MB'), '10.0f')}"
             f"{_f(100 * r['fwd_over_copy_bw'] if 'fwd_over_copy_bw' in r else None, '7.0f')}"

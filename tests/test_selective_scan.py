@@ -152,6 +152,22 @@ def test_long_sequence_default_chunks():
             assert scale_error(got_g[k], want_g[k]) <= TOL_F32, (name, k)
 
 
+@pytest.mark.parametrize("z", [True, False], ids=["z", "no-z"])
+def test_fused_backward_tiles(monkeypatch, z):
+    """The fused backward split into tiles of (batch, group) problems (as it does for big
+    states) gives the same gradients; tiny tiles forced here: 8 problems, 3 per tile."""
+    import hmt_jax.ops.scan_fused as sf
+
+    monkeypatch.setattr(sf, "BWD_TILE_FLOATS", 3 * 4 * 2)  # 3 problems of N * Dg = 8
+    a = make_inputs(4, 2, 8, 4, 11, 4, with_d=True, with_z=z, with_bias=True)
+    cot = jnp.asarray(np.random.default_rng(2).standard_normal((2, 8, 11)), jnp.float32)
+    want, want_g = value_and_grads(IMPLS["reference"], a, True, cot)
+    got, got_g = value_and_grads(sf.make_fused(4), a, True, cot)
+    assert scale_error(got, want) <= TOL_F32
+    for k in want_g:
+        assert scale_error(got_g[k], want_g[k]) <= TOL_F32, k
+
+
 def test_jit_vmap_grad():
     """jit(vmap(value_and_grad)) over a leading axis of two problems matches the reference
     run on each problem alone (custom_vjp rules and scans under vmap)."""

@@ -231,12 +231,54 @@ def _fused_fwd(u, delta, At, B, C, D, z, bias, st):
     return out, (u, delta, At, B, C, D, z, bias, res)
 
 
+# Backward tiles: the (batch, group) pairs are independent problems; the backward handles
+# as many at a time as keep one tile's state near this many floats (~100 KiB), because
+# each step touches several state-sized temporaries and the recomputed chunk, which then
+# stay in L2. The forward touches fewer and runs on the whole state (fewer, larger steps).
+BWD_TILE_FLOATS = 1 << 15
+
+
 def _fused_bwd(st, saved, dout):
-    u, delta, At, B, C, D, z, bias, res = saved
-    p = _params(u, delta, At, B, C, D, z, bias)
-    bufs, dA, dD, dbias = _backward(p, st, At, res, dout)
-    dz = bufs["z"] if st.has_z else jnp.zeros_like(z)
-    return bufs["u"], bufs["delta"], dA, bufs["B"], bufs["C"], dD, dz, dbias
+    u, delta, At, B, C, D, z, bias, (starts, x_tail, ypre) = saved
+    b, d, length = u.shape
+    g, n, dg = At.shape
+    probs = b * g
+    tile = max(1, min(probs, BWD_TILE_FLOATS // (n * dg)))
+    if tile >= probs:
+        p = _params(u, delta, At, B, C, D, z, bias)
+        bufs, dA, dD, dbias = _backward(p, st, At, (starts, x_tail, ypre), dout)
+        dz = bufs["z"] if st.has_z else jnp.zeros_like(z)
+        return bufs["u"], bufs["delta"], dA, bufs["B"], bufs["C"], dD, dz, dbias
+
+    # one problem = one (batch, group) pair: (1, Dg, L) rows, (1, 1, N, L) B/C, its A
+    rows = lambda a: a.reshape(probs, 1, dg, length)  # noqa: E731
+    per = lambda a: jnp.broadcast_to(a.reshape(1, g, dg), (b, g, dg)).reshape(probs, dg)  # noqa: E731
+    states = lambda a: a.reshape(a.shape[:-4] + (probs, 1, 1, n, dg))  # noqa: E731
+    xs = {
+        "u": rows(u), "delta": rows(delta), "dout": rows(dout),
+        "B": B.reshape(probs, 1, 1, n, length), "C": C.reshape(probs, 1, 1, n, length),
+        "At": jnp.broadcast_to(At[None], (b, g, n, dg)).reshape(probs, 1, n, dg),
+        "D": per(D), "bias": per(bias),
+        "starts": jnp.moveaxis(states(starts), 1, 0),
+    }  # fmt: skip
+    if x_tail is not None:
+        xs["x_tail"] = states(x_tail)
+    if st.has_z:
+        xs["z"], xs["ypre"] = rows(z), rows(ypre)
+
+    def one(q):
+        pq = _params(q["u"], q["delta"], q["At"], q["B"], q["C"], q["D"], q.get("z"), q["bias"])
+        res = (q["starts"], q.get("x_tail"), q.get("ypre"))
+        return _backward(pq, st, q["At"], res, q["dout"])
+
+    bufs, dA, dD, dbias = jax.lax.map(one, xs, batch_size=tile)  # stacked over problems
+    primal = {"u": u, "delta": delta, "B": B, "C": C, "z": z}
+    grads = {k: v.reshape(primal[k].shape) for k, v in bufs.items()}
+    dz = grads["z"] if st.has_z else jnp.zeros_like(z)
+    # A, D and delta_bias are shared by the batch: sum their per-problem gradients over it
+    dA = dA.reshape(b, g, n, dg).sum(0)
+    dD, dbias = (v.reshape(b, d).sum(0) for v in (dD, dbias))
+    return grads["u"], grads["delta"], dA, grads["B"], grads["C"], dD, dz, dbias
 
 
 _fused.defvjp(_fused_fwd, _fused_bwd)
