@@ -1,0 +1,139 @@
+"""GR-ConvNet (grconvnet3) in PyTorch, layer for layer as hmt_jax.models.grconvnet.GRConvNet.
+
+Benchmarks only (tests never import torch): the framework a user would otherwise pick, timed
+beside our JAX model in benchmarks/model_bench.py. ``load_from_nnx`` copies the weights of a
+JAX ``GRConvNet`` so the two can be checked to compute the same function before they are
+timed (``python benchmarks/torch_grconvnet.py`` prints that check).
+
+Layouts: torch is channels-first, x (B, C_in, H, W) -> (B, 4, H, W); ours is channels-last.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+
+class ResidualBlock(nn.Module):
+    """conv3x3-BN-ReLU-conv3x3-BN plus the input (no ReLU after the sum, as ours)."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.bn1 = nn.BatchNorm2d(channels)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.bn2 = nn.BatchNorm2d(channels)
+
+    def forward(self, x):
+        y = torch.relu(self.bn1(self.conv1(x)))
+        return self.bn2(self.conv2(y)) + x
+
+
+class GRConvNet(nn.Module):
+    """9x9 conv, two stride-2 4x4 convs (BN+ReLU), five residual blocks, three transposed
+    convs, dropout and the four heads as one 4-channel 2x2 conv (same function as four)."""
+
+    def __init__(self, in_channels: int = 4, channel_size: int = 32, dropout: float = 0.1):
+        super().__init__()
+        c = channel_size
+        self.conv1 = nn.Conv2d(in_channels, c, 9, padding=4)
+        self.bn1 = nn.BatchNorm2d(c)
+        self.conv2 = nn.Conv2d(c, 2 * c, 4, stride=2, padding=1)
+        self.bn2 = nn.BatchNorm2d(2 * c)
+        self.conv3 = nn.Conv2d(2 * c, 4 * c, 4, stride=2, padding=1)
+        self.bn3 = nn.BatchNorm2d(4 * c)
+        self.res = nn.ModuleList([ResidualBlock(4 * c) for _ in range(5)])
+        self.conv4 = nn.ConvTranspose2d(4 * c, 2 * c, 4, stride=2, padding=1, output_padding=1)
+        self.bn4 = nn.BatchNorm2d(2 * c)
+        self.conv5 = nn.ConvTranspose2d(2 * c, c, 4, stride=2, padding=2, output_padding=1)
+        self.bn5 = nn.BatchNorm2d(c)
+        self.conv6 = nn.ConvTranspose2d(c, c, 9, stride=1, padding=4)
+        self.dropout = nn.Dropout(dropout)
+        self.heads = nn.Conv2d(c, 4, 2)
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d | nn.ConvTranspose2d):
+                nn.init.xavier_uniform_(m.weight, gain=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = torch.relu(self.bn1(self.conv1(x)))
+        x = torch.relu(self.bn2(self.conv2(x)))
+        x = torch.relu(self.bn3(self.conv3(x)))
+        for block in self.res:
+            x = block(x)
+        x = torch.relu(self.bn4(self.conv4(x)))
+        x = torch.relu(self.bn5(self.conv5(x)))
+        x = self.conv6(x)
+        return self.heads(self.dropout(x))
+
+
+def grasp_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Smooth L1 summed over the four maps, as hmt_jax.models.loss.grasp_loss (NCHW)."""
+    f = nn.functional.smooth_l1_loss
+    return sum(f(pred[:, i], target[:, i]) for i in range(4))
+
+
+def num_params(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def _t(a) -> torch.Tensor:
+    return torch.from_numpy(np.array(a, np.float32))  # a copy: jax arrays are read-only
+
+
+def load_from_nnx(model: GRConvNet, jax_model) -> GRConvNet:
+    """Copies a JAX ``hmt_jax.models.grconvnet.GRConvNet``'s parameters and BN statistics."""
+
+    def conv(dst: nn.Conv2d, src):  # nnx kernel (kh, kw, in, out) -> torch (out, in, kh, kw)
+        dst.weight.data = _t(np.transpose(np.asarray(src.kernel[...]), (3, 2, 0, 1)))
+        dst.bias.data = _t(src.bias[...])
+
+    def deconv(dst: nn.ConvTranspose2d, src):
+        # transpose_kernel=True: nnx holds the kernel of the forward conv this transposes,
+        # (kh, kw, out, in) spatially as torch; torch's layout is (in, out, kh, kw).
+        dst.weight.data = _t(np.transpose(np.asarray(src.kernel[...]), (3, 2, 0, 1)))
+        dst.bias.data = _t(src.bias[...])
+
+    def bn(dst: nn.BatchNorm2d, src):
+        dst.weight.data, dst.bias.data = _t(src.scale[...]), _t(src.bias[...])
+        dst.running_mean.data, dst.running_var.data = _t(src.mean[...]), _t(src.var[...])
+
+    for name in ("conv1", "conv2", "conv3", "heads"):
+        conv(getattr(model, name), getattr(jax_model, name))
+    for name in ("conv4", "conv5", "conv6"):
+        deconv(getattr(model, name), getattr(jax_model, name))
+    for name in ("bn1", "bn2", "bn3", "bn4", "bn5"):
+        bn(getattr(model, name), getattr(jax_model, name))
+    for dst, src in zip(model.res, jax_model.res, strict=True):
+        conv(dst.conv1, src.conv1)
+        conv(dst.conv2, src.conv2)
+        bn(dst.bn1, src.bn1)
+        bn(dst.bn2, src.bn2)
+    return model
+
+
+def check_same_function(size: int = 64, in_channels: int = 4, seed: int = 0) -> dict:
+    """Eval-mode outputs of the JAX model and its torch copy on one random image."""
+    import jax
+    from flax import nnx
+
+    from hmt_jax.models.grconvnet import GRConvNet as JaxGRConvNet
+    from hmt_jax.models.grconvnet import num_params as jax_num_params
+
+    jm = JaxGRConvNet(in_channels, rngs=nnx.Rngs(seed))
+    jm.eval()
+    tm = load_from_nnx(GRConvNet(in_channels), jm).eval()
+    x = np.asarray(jax.random.normal(jax.random.key(seed), (2, size, size, in_channels)))
+    want = np.asarray(jm(x))  # (B, H, W, 4)
+    with torch.no_grad():
+        got = tm(_t(x).permute(0, 3, 1, 2)).permute(0, 2, 3, 1).numpy()
+    return {
+        "params_jax": jax_num_params(jm),
+        "params_torch": num_params(tm),
+        "max_abs_diff": float(np.max(np.abs(got - want))),
+        "output_scale": float(np.max(np.abs(want))),
+    }
+
+
+if __name__ == "__main__":
+    print(check_same_function())
