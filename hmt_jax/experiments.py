@@ -404,7 +404,8 @@ def render_markdown(table: dict) -> str:
         f"{data}, {s['split']}-wise split, {protocol}; HMT preset {s['preset']}, "
         f"{s['image_size']} px; {s['epochs']} epoch(s){steps} (budget {s['budget']}), batch "
         f"{s['batch_size']}, lr {s['lr']}, seed {s['seed']}. Accuracy: top-1 grasp accuracy "
-        "(%) after the last epoch on the held-out images (± : std over folds).",
+        "(%) after the last epoch on the held-out images"
+        + (" (mean ± std over folds)." if s["folds"] > 1 else "."),
         "",
     ]
     mod = MODALITY_NAMES.get
@@ -428,25 +429,18 @@ def render_markdown(table: dict) -> str:
             lambda k: f"{k.capitalize()} skip-connections",
         )
     else:
-        header = ["Method", "Input", "Accuracy (%)", "Paper (%)", "Time (ms)"]
+        with_paper = any(c["paper_accuracy_pct"] for c in cells)
+        header = ["Method", "Input", "Accuracy (%)"] + ["Paper (%)"] * with_paper + ["Time (ms)"]
         lines = [_row(header), _row(["---"] * len(header))]
         for c in cells:
             method = MODEL_NAMES[c["model"]] + (f" ({s['preset']})" if c["model"] == "hmt" else "")
-            lat = c.get("latency_ms_per_image")
-            p = c["paper_accuracy_pct"]
-            lines.append(
-                _row(
-                    [
-                        method,
-                        mod(c["modality"]),
-                        _pct(c),
-                        f"{p:.1f}" if p else "-",
-                        f"{lat:.1f}" if lat is not None else "-",
-                    ]
-                )
-            )
+            lat, p = c.get("latency_ms_per_image"), c["paper_accuracy_pct"]
+            vals = [method, mod(c["modality"]), _pct(c)]
+            vals += [f"{p:.1f}" if p else "-"] * with_paper
+            vals.append(f"{lat:.1f}" if lat is not None else "-")
+            lines.append(_row(vals))
         out += lines
-        out += ["", "Time: median forward time per image in the evaluation batches, this machine."]
+        out += ["", "Time: median forward time per image of the evaluation batches, this machine."]
     return "\n".join(out) + "\n"
 
 

@@ -165,7 +165,7 @@ def test_skips_markdown_folds_and_failures():
     assert "| Modality \\ Connections | With skip-connections | Without skip-connections |" in lines
     assert "| D (%) | 60.00 ± 14.14 | 61.00 ± 14.14 |" in lines
     assert "| RGB-D (%) | 64.00 ± 14.14 | failed |" in lines
-    assert "2-fold" in lines[2]
+    assert "2-fold" in lines[2] and "(mean ± std over folds)" in lines[2]
 
 
 def test_baselines_markdown_long_layout():
@@ -185,6 +185,11 @@ def test_baselines_markdown_long_layout():
         "| GR-ConvNet | RGB-D | 50.00 | 91.0 | 3.5 |",
     ]
     assert "| HMT-Grasp (small) | RGB-D | 75.00 | 93.3 | 5.5 |" in lines
+    # No paper numbers for the synthetic data: no paper column.
+    plan = ex.make_plan("baselines", _base())
+    md = ex.render_markdown(ex.table_json(plan, {r.name: _report(0.5) for r in plan.runs}))
+    assert "| Method | Input | Accuracy (%) | Time (ms) |" in md.splitlines()
+    assert "| GR-ConvNet | RGB-D | 50.00 | 2.0 |" in md.splitlines()
 
 
 # --------------------------------------------------------------------------- running
