@@ -113,6 +113,13 @@ def gelu(x: jax.Array) -> jax.Array:
     return jax.nn.gelu(x, approximate=False)
 
 
+def drop_path_layer(rate: float, rngs: nnx.Rngs) -> nnx.Dropout:
+    """timm's DropPath for (B, H, W, C) maps: one keep/drop draw per sample, kept samples scaled
+    by 1/(1 - rate); active in train mode only. At rate 0 it holds no rng stream, so the model
+    state carries no dropout keys it never uses."""
+    return nnx.Dropout(rate, broadcast_dims=(1, 2, 3), rngs=rngs if rate > 0 else None)
+
+
 # --- torch state_dict import --------------------------------------------------------------
 
 

@@ -29,6 +29,7 @@ from hmt_jax.models.common import linear, torch_default_bias_init, torch_default
 from hmt_jax.models.conv import ConvBNAct, DoubleConv
 from hmt_jax.models.swin import PatchMerging, SwinTransformerBlock
 from hmt_jax.models.vmamba import VSSBlock
+from hmt_jax.ops import IMPLS
 
 OUTPUTS = ("pos", "cos", "sin", "width")
 NUM_STAGES = 4
@@ -74,6 +75,13 @@ class HMTConfig:
             depths = getattr(self, name)
             if len(depths) != NUM_STAGES or any(d < 1 for d in depths):
                 bad(f"{name} must be {NUM_STAGES} positive ints, got {depths}")
+        if self.scan_impl != "auto" and self.scan_impl not in IMPLS:
+            bad(f"scan_impl {self.scan_impl!r} is not 'auto' or one of {sorted(IMPLS)}")
+        if self.window_size < 1 or self.head_dim < 1:
+            bad(
+                f"window_size and head_dim must be positive, got {self.window_size}, "
+                f"{self.head_dim}"
+            )
         if self.use_transformer:
             if c % self.head_dim:
                 bad(f"base_width {c} must be a multiple of head_dim {self.head_dim}")
@@ -113,7 +121,7 @@ class HMTConfig:
                 base_width=16,
                 window_size=4,
                 head_dim=8,
-                swin_depths=(2, 2, 1, 1),
+                swin_depths=(2, 1, 1, 1),
                 vss_depths=(1, 1, 1, 1),
                 d_state=4,
             ),

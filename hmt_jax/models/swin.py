@@ -18,6 +18,7 @@ from flax import nnx
 from hmt_jax.models.common import (
     TorchStateDict,
     assign,
+    drop_path_layer,
     gelu,
     layer_norm,
     linear,
@@ -159,8 +160,7 @@ class SwinTransformerBlock(nnx.Module):
         self.attn = WindowAttention(dim, window_size, num_heads, qkv_bias=qkv_bias, rngs=rngs)
         self.norm2 = layer_norm(dim, rngs=rngs)
         self.mlp = Mlp(dim, int(dim * mlp_ratio), rngs=rngs)
-        # Per-sample mask over (H, W, C) = timm's DropPath (drop, scale the kept by 1/keep).
-        self.drop_path = nnx.Dropout(drop_path, broadcast_dims=(1, 2, 3), rngs=rngs)
+        self.drop_path = drop_path_layer(drop_path, rngs)
 
     @property
     def attn_mask(self) -> np.ndarray | None:

@@ -30,6 +30,7 @@ from flax import nnx
 from hmt_jax.models.common import (
     TorchStateDict,
     assign,
+    drop_path_layer,
     layer_norm,
     linear,
     load_conv,
@@ -47,14 +48,15 @@ K = 4  # scan directions: row-major, column-major, and both reversed
 
 def dt_bias_init(
     key, d_inner: int, dt_min: float = 1e-3, dt_max: float = 0.1, floor: float = 1e-4
-) -> jax.Array:
-    """(d_inner,) bias b with softplus(b) = dt, dt log-uniform in [dt_min, dt_max] (>= floor):
-    VM-UNet's ``dt_init``, inverse softplus written dt + log(-expm1(-dt)) as there."""
+) -> np.ndarray | jax.Array:
+    """(d_inner,) float32 bias b with softplus(b) = dt, dt log-uniform in [dt_min, dt_max]
+    (>= floor): VM-UNet's ``dt_init``, the inverse softplus written dt + log(-expm1(-dt)) as
+    there. numpy on the host, jax under a trace (see ``common.sample_uniform``)."""
     u = sample_uniform(key, (d_inner,), 0.0, 1.0)
     xp = np if isinstance(u, np.ndarray) else jnp  # host draw, or jax under a trace
     dt = xp.exp(u * (math.log(dt_max) - math.log(dt_min)) + math.log(dt_min))
     dt = xp.maximum(dt, floor)
-    return jnp.asarray(dt + xp.log(-xp.expm1(-dt)), jnp.float32)
+    return (dt + xp.log(-xp.expm1(-dt))).astype(np.float32)
 
 
 class SS2D(nnx.Module):
@@ -105,11 +107,9 @@ class SS2D(nnx.Module):
         self.x_proj_weight = nnx.Param(uniform_init(xb)(rngs.params(), (K, r + 2 * d_state, e)))
         dtb = r**-0.5 * dt_scale
         self.dt_projs_weight = nnx.Param(uniform_init(dtb)(rngs.params(), (K, e, r)))
-        self.dt_projs_bias = nnx.Param(
-            jnp.stack(
-                [dt_bias_init(rngs.params(), e, dt_min, dt_max, dt_init_floor) for _ in range(K)]
-            )
-        )
+        biases = [dt_bias_init(rngs.params(), e, dt_min, dt_max, dt_init_floor) for _ in range(K)]
+        xp = np if isinstance(biases[0], np.ndarray) else jnp
+        self.dt_projs_bias = nnx.Param(jnp.asarray(xp.stack(biases)))  # (K, E)
         a = np.log(np.arange(1, d_state + 1, dtype=np.float32))  # S4D-real: A = -(1..N)
         self.A_logs = nnx.Param(jnp.asarray(np.tile(a, (K * e, 1))))  # (K*E, N)
         self.Ds = nnx.Param(jnp.asarray(np.ones((K * e,), np.float32)))
@@ -168,7 +168,7 @@ class VSSBlock(nnx.Module):
         self.self_attention = SS2D(
             hidden_dim, d_state=d_state, expand=expand, scan_impl=scan_impl, rngs=rngs
         )
-        self.drop_path = nnx.Dropout(drop_path, broadcast_dims=(1, 2, 3), rngs=rngs)
+        self.drop_path = drop_path_layer(drop_path, rngs)
 
     def __call__(self, x: jax.Array) -> jax.Array:
         if x.ndim != 4 or x.shape[-1] != self.hidden_dim:

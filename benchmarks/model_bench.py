@@ -1,0 +1,206 @@
+"""HMT forward latency (batch 1) and train-step throughput (batch 8) per preset and scan impl.
+
+Usage::
+
+    python benchmarks/model_bench.py              # small; reference, fused, associative (~4 min)
+    python benchmarks/model_bench.py --quick      # small, fused, fewer repeats (~1 min)
+    python benchmarks/model_bench.py --presets paper --impls fused associative   # ~4 min each
+    python benchmarks/model_bench.py --json benchmarks/results/model_bench.json
+
+Every figure is the median of ``--repeats`` timed calls after one warm-up call (which also
+compiles; its time is reported separately as "compile"), each ended by block_until_ready.
+Forward: ``model.eval()``, one (1, 224, 224, C_in) image. Train step: ``model.train()``,
+Adam (lr 1e-3), grasp_loss, a batch of 8, parameters and optimiser state updated in place
+(donated), so it is the step a training loop runs. Inputs are random: the cost does not depend
+on the values. Compare figures as ratios within one run; the machine (CPU model from
+/proc/cpuinfo, JAX backend and device) is printed and stored with the results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import nnx
+from tqdm import tqdm
+
+from hmt_jax.models import HMT, HMTConfig, grasp_loss
+from hmt_jax.models.summary import count_params
+from hmt_jax.ops import IMPLS, auto_impl
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _median_seconds(fn, repeats: int) -> tuple[float, float]:
+    """(first call incl. compile, median of ``repeats`` further calls), seconds."""
+    t = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t)
+    return first, statistics.median(times)
+
+
+def bench_one(
+    preset: str,
+    impl: str,
+    *,
+    in_channels: int,
+    repeats: int,
+    train_batch: int,
+    train_repeats: int,
+    train: bool = True,
+) -> dict:
+    """Forward latency at batch 1 and (``train``) the train step at ``train_batch``."""
+    config = HMTConfig.preset(preset, in_channels=in_channels, scan_impl=impl)
+    model = HMT(config, rngs=nnx.Rngs(0))
+    result = {
+        "preset": preset,
+        "impl": impl,
+        "params": count_params(model),
+        "image_size": config.image_size,
+        "in_channels": in_channels,
+    }
+
+    key = jax.random.key(0)
+    x1 = jax.random.normal(key, (1, *config.input_shape), jnp.float32)
+    model.eval()
+    forward = nnx.jit(lambda m, x: m(x))
+    first, med = _median_seconds(lambda: forward(model, x1), repeats)
+    result.update(forward_compile_s=first - med, forward_ms=1e3 * med)
+    if not train:
+        return result
+
+    model.train()
+    optimizer = nnx.Optimizer(model, optax.adam(1e-3), wrt=nnx.Param)
+    xb = jax.random.normal(key, (train_batch, *config.input_shape), jnp.float32)
+    s = config.image_size
+    target = jax.random.uniform(key, (train_batch, s, s, 4), jnp.float32, -1.0, 1.0)
+
+    @nnx.jit(donate_argnums=(0, 1))
+    def train_step(model, optimizer, x, target):
+        loss, grads = nnx.value_and_grad(lambda m: grasp_loss(m(x), target))(model)
+        optimizer.update(model, grads)
+        return loss
+
+    first, med = _median_seconds(lambda: train_step(model, optimizer, xb, target), train_repeats)
+    result.update(
+        train_compile_s=first - med,
+        train_step_ms=1e3 * med,
+        train_images_per_s=train_batch / med,
+        train_batch=train_batch,
+    )
+    return result
+
+
+def _row(r: dict, batch: int) -> str:
+    train = (
+        f"{r['train_step_ms']:.0f} | {r['train_images_per_s']:.2f} | "
+        f"{r['forward_compile_s']:.0f} / {r['train_compile_s']:.0f}"
+        if "train_step_ms" in r
+        else f"- | - | {r['forward_compile_s']:.0f} / -"
+    )
+    return (
+        f"| {r['preset']} | {r['impl']} | {r['params'] / 1e6:.2f} M | {r['forward_ms']:.1f} | "
+        f"{train} |"
+    )
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--presets", nargs="+", default=None, help="presets (default: small)")
+    parser.add_argument(
+        "--impls",
+        nargs="+",
+        default=None,
+        help="scan impls (default: reference fused associative; --quick: fused)",
+    )
+    parser.add_argument("--in-channels", type=int, default=4)
+    parser.add_argument(
+        "--repeats", type=int, default=None, help="timed forward calls (default 5, --quick 3)"
+    )
+    parser.add_argument(
+        "--train-repeats", type=int, default=None, help="timed train steps (default 3, --quick 2)"
+    )
+    parser.add_argument("--train-batch", type=int, default=8)
+    parser.add_argument(
+        "--skip-train",
+        action="store_true",
+        help="forward only (e.g. associative at the paper preset, whose train step needs many "
+        "GB for its (B, K*E, L, N) scan arrays)",
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="small preset, fused scan, fewer repeats"
+    )
+    parser.add_argument("--json", type=Path, default=None, help="write results here")
+    args = parser.parse_args(argv)
+
+    presets = args.presets or ["small"]
+    impls = args.impls or (["fused"] if args.quick else ["reference", "fused", "associative"])
+    unknown = [i for i in impls if i not in IMPLS and i != "auto"]
+    if unknown:
+        parser.error(f"unknown --impls {unknown}; available: {sorted(IMPLS)} or auto")
+    repeats = args.repeats or (3 if args.quick else 5)
+    train_repeats = args.train_repeats or (2 if args.quick else 3)
+
+    machine = {
+        "cpu": cpu_model(),
+        "backend": jax.default_backend(),
+        "device": str(jax.devices()[0].device_kind),
+        "jax": jax.__version__,
+        "auto_impl": auto_impl(),
+    }
+    print(f"machine: {machine}")
+    results = []
+    runs = [(p, i) for p in presets for i in impls]
+    for preset, impl in tqdm(runs, desc="model_bench", unit="config"):
+        r = bench_one(
+            preset,
+            impl,
+            in_channels=args.in_channels,
+            repeats=repeats,
+            train_batch=args.train_batch,
+            train_repeats=train_repeats,
+            train=not args.skip_train,
+        )
+        results.append(r)
+        tqdm.write(_row(r, args.train_batch))
+
+    print()
+    print(
+        f"| preset | scan impl | params | forward b1 (ms) | train step b{args.train_batch} (ms) "
+        f"| train img/s | compile fwd / train (s) |"
+    )
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
+    for r in results:
+        print(_row(r, args.train_batch))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(
+            json.dumps({"machine": machine, "command": sys.argv, "results": results}, indent=1)
+        )
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
