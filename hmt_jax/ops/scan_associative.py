@@ -15,10 +15,16 @@ For SS2D the four directions arrive as one ``(B, 4 E, L)`` problem with grouped
 ``(B, 4, N, L)`` B/C, so all four go through one scan: the group axis is just another
 batch axis of the prefix.
 
-``chunked`` runs the associative scan inside chunks of ``chunk`` positions and carries the
+``chunked`` runs an associative scan inside chunks of ``chunk`` positions and carries the
 state sequentially across chunks; the chunk body is rematerialised (``jax.checkpoint``), so
 backward saves only the L/chunk carried states: O(B D N L / chunk) memory instead of
-O(B D N L), at the cost of recomputing each chunk once.
+O(B D N L), at the cost of recomputing each chunk once. Inside a chunk the prefix is the
+Hillis-Steele doubling (log2(chunk) levels, each one fused elementwise pass over the chunk)
+rather than ``lax.associative_scan``'s odd/even recursion, whose strided slices and
+interleaves cost several passes per level: with chunk 8 the doubling chunked scan measured
+about 2x faster forward and 1.5x faster forward+backward on CPU than the recursion with
+chunk 64 (docs/scan.md). The default chunk is 8 on CPU and 64 elsewhere (fewer sequential
+steps where the parallel levels are cheap).
 
 Layout: time-major ``(L, B, G, N, Dg)`` with channels minor (vectorised, and the prefix
 slices whole contiguous slabs along the leading axis).
@@ -42,7 +48,7 @@ __all__ = [
     "core_reference",
 ]
 
-DEFAULT_CHUNK = 64
+DEFAULT_CHUNK = {"cpu": 8}  # backend -> chunk length; 64 for the others
 
 
 def _time_major(u, delta, B, C, groups):
@@ -103,15 +109,30 @@ def associative_core(u, delta, A, B, C):
     return jnp.moveaxis(y, 0, -1).reshape(b, d, l)
 
 
-def chunked_core(u, delta, A, B, C, *, chunk: int = DEFAULT_CHUNK):
+def _doubling_prefix(a, b):
+    """Inclusive prefix of (a, b) pairs along axis 0 by Hillis-Steele doubling: after the
+    level with shift k every position holds the composition of its last 2k pairs."""
+    k = 1
+    while k < a.shape[0]:
+        pad = [(k, 0)] + [(0, 0)] * (a.ndim - 1)
+        a_prev = jnp.pad(a[:-k], pad, constant_values=1.0)  # identity before the start
+        b_prev = jnp.pad(b[:-k], pad)
+        a, b = _combine((a_prev, b_prev), (a, b))
+        k *= 2
+    return a, b
+
+
+def chunked_core(u, delta, A, B, C, *, chunk: int | None = None):
     """Scan core: u, delta (B, D, L) f32; A (D, N); B, C (B, G, N, L) -> y (B, D, L) f32.
 
-    Associative scan within chunks of ``chunk`` positions, sequential carry across them,
-    the chunk body rematerialised in backward.
+    Associative (doubling) prefix within chunks of ``chunk`` positions, sequential carry
+    across them, the chunk body rematerialised in backward.
     """
     b, d, l = u.shape
     n = A.shape[1]
     At, g = _split(u, delta, A, B)
+    if chunk is None:
+        chunk = DEFAULT_CHUNK.get(jax.default_backend(), 64)
     chunk = min(chunk, max(l, 1))
     u_t, d_t, B_t, C_t = _time_major(u, delta, B, C, g)
     xs = _pad_chunks((u_t, d_t, B_t, C_t), l, chunk)  # padding: zero delta = identity steps
@@ -120,7 +141,7 @@ def chunked_core(u, delta, A, B, C, *, chunk: int = DEFAULT_CHUNK):
     def body(x0, inp):  # x0: (B, G, N, Dg)
         uc, dc, bc, cc = inp
         a, bx = _discretise(At, dc, uc, bc)
-        a_cum, x_loc = jax.lax.associative_scan(_combine, (a, bx), axis=0)
+        a_cum, x_loc = _doubling_prefix(a, bx)
         x = a_cum * x0 + x_loc  # (chunk, B, G, N, Dg): states given the carried-in one
         return x[-1], jnp.einsum("tbgnd,tbgn->tbgd", x, cc)
 
@@ -138,7 +159,7 @@ Returns (B, D, L) in u's dtype. Materialises (L, B, D, N) decay/input pairs.
 """
 
 
-def make_chunked(chunk: int = DEFAULT_CHUNK):
+def make_chunked(chunk: int | None = None):
     """``chunked`` with another chunk length (same signature as the reference)."""
     return with_core(functools.partial(chunked_core, chunk=chunk), "selective_scan_chunked")
 
