@@ -1,12 +1,15 @@
 #!/usr/bin/env bash
 # GPU checks of the selective-scan kernels, for a session that is lent a GPU.
 #
-#   OUT=/some/dir bash benchmarks/gpu_check.sh [--quick]
+#   OUT=/some/dir bash benchmarks/gpu_check.sh [--quick | --full]
 #
 # 1. the Pallas tests compiled by Triton (HMT_PALLAS_INTERPRET=0) and every XLA impl's tests,
 # 2. the parity fixtures with every impl (pallas compiled),
-# 3. benchmarks/scan_bench.py on the GPU (all impls, SS2D stage shapes, B = 1 and 8; with
-#    --quick stage 1 only), table and JSON with %-of-copy-bandwidth.
+# 3. benchmarks/scan_bench.py on the GPU: stages 1 and 3 (56x56, 14x14), B = 1 and 8, the
+#    four fast impls (--full: all stages and the reference too; --quick: stage 1 only),
+#    table and JSON with %-of-copy-bandwidth.
+# Sized to fit one 10-minute device call: pytest <= 300 s, parity <= 120 s, bench <= 420 s
+# (each step is cut by `timeout` and the others still run).
 # Everything lands under $OUT (default ./gpu_check_out). Needs a CUDA jaxlib (jax[cuda12]
 # 0.10.2); the GPU machine has no network, so it must already be installed there.
 set -uo pipefail
@@ -39,10 +42,13 @@ timeout 120 python -m hmt_jax.tools.parity -v tests/fixtures/selective_scan_*.np
 log "parity rc=$? ($(grep -c PASS "$OUT/parity.txt") PASS)"
 
 log "scan benchmark"
+FAST=(--impls associative chunked fused pallas)
 if [ "$QUICK" = "--quick" ]; then
-  ARGS=(--stages 1 --batches 1 8)
-else
+  ARGS=(--stages 1 --batches 1 8 "${FAST[@]}")
+elif [ "$QUICK" = "--full" ]; then
   ARGS=(--stages 1 2 3 4 --batches 1 8)
+else
+  ARGS=(--stages 1 3 --batches 1 8 "${FAST[@]}")
 fi
 timeout 420 python benchmarks/scan_bench.py "${ARGS[@]}" --no-torch --repeats 10 \
   --json "$OUT/scan_bench_gpu.json" > "$OUT/scan_bench_gpu.txt" 2> "$OUT/scan_bench_gpu.err"

@@ -282,8 +282,10 @@ def main(argv=None) -> int:
             case["torch_L"] = tl
             case["torch_fwd_ms"] = tf * length / tl * 1e3
             case["torch_fwd_bwd_ms"] = tb * length / tl * 1e3
-        if backend == "gpu":
-            case["copy_GBps"] = copy_bandwidth(256 << 20, args.repeats) / 1e9
+        # x -> x + 1 on 256 MiB: on a GPU the bandwidth to compare the kernels with; on a
+        # CPU it includes the page faults of a fresh output buffer, the price every
+        # materialised (B, D, L, N) array pays (docs/scan.md)
+        case["copy_GBps"] = copy_bandwidth(256 << 20, args.repeats) / 1e9
         inp, w = make_inputs(b, d, length)
         min_bytes = 4 * (2 * b * K * d * length + 2 * b * K * N * length + b * K * d * length)
         for impl in args.impls:
@@ -300,8 +302,14 @@ def main(argv=None) -> int:
                 bar.update()
                 continue
             reps = args.repeats if not (impl == "pallas" and backend != "gpu") else 1
-            tf = timeit(fwd, *inp, repeats=reps)
-            tb = timeit(fwd_bwd, inp, w, repeats=reps)
+            try:
+                tf = timeit(fwd, *inp, repeats=reps)
+                tb = timeit(fwd_bwd, inp, w, repeats=reps)
+            except Exception as e:  # noqa: BLE001 - e.g. a kernel that fails to compile
+                row["skipped"] = f"error: {type(e).__name__}: {str(e)[:200]}"
+                results.append(row)
+                bar.update()
+                continue
             row["fwd_ms"], row["fwd_bwd_ms"] = tf * 1e3, tb * 1e3
             row["fwd_cpu_ms"] = CPU_SECONDS[fwd] * 1e3
             row["fwd_bwd_cpu_ms"] = CPU_SECONDS[fwd_bwd] * 1e3
@@ -356,7 +364,7 @@ def print_table(info, results):
                     f"; torch loop {r['torch_fwd_ms']:.0f} / {r['torch_fwd_bwd_ms']:.0f} ms{scaled}"
                 )
             if "copy_GBps" in r:
-                line += f"; copy {r['copy_GBps']:.0f} GB/s"
+                line += f"; copy {r['copy_GBps']:.1f} GB/s"
             print(line)
             print(
                 f"  {'impl':<12}{'fwd ms':>9}{'cpu ms':>8}{'ns/upd':>8}{'x exp':>7}{'x loop':>7}"
