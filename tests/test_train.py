@@ -206,7 +206,8 @@ def worst(a, b):
 # sharded and the single-device program to float32 reduction-order noise: 1.7e-5 and 1.4e-5
 # of the largest update after one and two steps (measured). Two steps, not more: by the
 # third, train-mode BatchNorm over the tiny preset's 2x2 stage-4 maps amplifies that noise
-# chaotically (1.7e-3, equally with the reference scan), which says nothing about sharding. Adam would not do: its first update is lr * sign(g) elementwise, so parameters
+# chaotically (1.7e-3, equally with the reference scan), which says nothing about sharding.
+# Adam would not do: its first update is lr * sign(g) elementwise, so parameters
 # whose exact gradient is zero move by +-lr on rounding noise in either run.
 sgd = lambda m: nnx.Optimizer(m, optax.sgd(1e-2), wrt=nnx.Param)  # noqa: E731
 (l1, d1, s1), (l2, d2, s2) = run(1, sgd), run(2, sgd)
