@@ -272,3 +272,42 @@ def test_nonfinite_steps_are_skipped_then_stop_the_run(tmp_path):
     )
     with pytest.raises(NonFiniteLossError, match="2 consecutive non-finite losses"):
         train_fold(cfg, tmp_path, _NaNTask())
+
+
+def test_real_jacquard_samples_train_evaluate_export_predict(jacquard_samples, tmp_path):
+    """The same path on the real Jacquard sample pack (48 views), in place in ../shared."""
+    import cv2
+
+    from hmt_jax.evaluate_lib import evaluate, load_model
+    from hmt_jax.export import export_model
+    from hmt_jax.predict import GraspPredictor
+    from hmt_jax.train_lib import train_and_evaluate
+
+    cfg = Config.for_dataset(
+        "jacquard",
+        manual_dir=str(jacquard_samples),
+        data_dir=str(tmp_path / "tfds"),
+        preset="tiny",
+        epochs=1,
+        max_steps_per_epoch=2,
+        batch_size=4,
+        eval_batch_size=8,
+        val_fraction=0.25,
+        scan_impl="fused",
+    )
+    report = train_and_evaluate(cfg, tmp_path / "run")
+    assert report["count"] == 12  # 25% of the 48 real views
+    assert report["split"]["num_examples"] == 48
+    ev = evaluate(tmp_path / "run", figures=1, out_dir=tmp_path / "eval")
+    assert ev["count"] == 12 and len(ev["figures"]) == 1
+    model, mcfg = load_model(tmp_path / "run" / "best")
+    path = export_model(model, mcfg, tmp_path / "jq.hmt", platforms=("cpu",))
+    rgb_path = next(jacquard_samples.rglob("*_RGB.png"))
+    rgb = cv2.cvtColor(cv2.imread(str(rgb_path)), cv2.COLOR_BGR2RGB)
+    depth = cv2.imread(
+        str(rgb_path).replace("_RGB.png", "_perfect_depth.tiff"), cv2.IMREAD_UNCHANGED
+    )
+    g = GraspPredictor.from_export(path).predict(rgb=rgb, depth=depth)
+    assert len(g) <= 1 and g.maps["q"].shape == (64, 64)
+    if len(g):
+        assert np.all((g.center >= 0) & (g.center < 1024))
