@@ -1,0 +1,351 @@
+"""HMT (each preset), GR-ConvNet and GG-CNN2 in JAX, and GR-ConvNet in PyTorch, side by side.
+
+Usage::
+
+    python benchmarks/compare_bench.py                    # everything, batch 1 and 8
+    python benchmarks/compare_bench.py --models grconvnet torch_grconvnet --batches 1
+    python benchmarks/compare_bench.py --json benchmarks/results/compare_bench.json
+
+Per model, at 224 px RGB-D (the tiny preset only exists at 64 px): parameters; forward FLOPs
+per image from XLA's cost analysis (one multiply or one add is a FLOP; for HMT the selective
+scan's loop iterations that XLA counts once are added as ``hmt_jax.models.summary`` does; for
+torch, ``torch.utils.flop_counter``, which counts convolutions only); then at each batch size
+the forward latency (eval mode) and the train-step throughput (train mode: grasp loss, Adam
+lr 1e-3, parameters updated in place). Every time is the median of timed calls after two
+warm-up calls (the first compiles; its time is reported as "compile"), each ended by
+``block_until_ready`` (torch runs eagerly and synchronously on the CPU). Inputs are random:
+the cost does not depend on the values. The torch model is ours (benchmarks/torch_grconvnet.py,
+the same layers) and is first checked to compute the same function as the JAX one.
+
+The machine (CPU model from /proc/cpuinfo, cores, JAX backend, torch threads) is printed and
+stored with the results; compare figures as ratios within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import nnx
+from tqdm import tqdm
+
+from hmt_jax.models.grconvnet import build_baseline
+from hmt_jax.models.hmt import HMT, HMTConfig
+from hmt_jax.models.loss import grasp_loss
+from hmt_jax.models.summary import count_params, summarize
+
+MODELS = ("hmt_paper", "hmt_small", "hmt_tiny", "grconvnet", "ggcnn2", "torch_grconvnet")
+NAMES = {
+    "hmt_paper": "HMT paper",
+    "hmt_small": "HMT small",
+    "hmt_tiny": "HMT tiny",
+    "grconvnet": "GR-ConvNet",
+    "ggcnn2": "GG-CNN2",
+    "torch_grconvnet": "GR-ConvNet (PyTorch)",
+}
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def timed(
+    fn, min_time: float, min_repeats: int, max_repeats: int, extra_warmup: bool = True
+) -> tuple[float, float]:
+    """(first call incl. compile, median of the timed calls), seconds; ``fn`` blocks."""
+    t = time.perf_counter()
+    fn()
+    first = time.perf_counter() - t
+    if extra_warmup:  # the first call after a compile can still pay for allocation
+        fn()
+    times: list[float] = []
+    start = time.perf_counter()
+    while len(times) < max_repeats and (
+        len(times) < min_repeats or time.perf_counter() - start < min_time
+    ):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return first, statistics.median(times)
+
+
+# --------------------------------------------------------------------------- JAX
+
+
+def _jax_model(name: str, in_channels: int, size: int):
+    if name.startswith("hmt_"):
+        preset = name[4:]
+        config = HMTConfig.preset(preset, in_channels=in_channels)
+        if preset != "tiny":
+            config = config.replace(image_size=size)
+        return HMT(config, rngs=nnx.Rngs(0)), config.image_size, config
+    return build_baseline(name, in_channels, rngs=nnx.Rngs(0)), size, None
+
+
+def _xla_forward_flops(model, x_shape) -> float:
+    graphdef, state = nnx.split(model)
+    run = jax.jit(lambda state, x: nnx.merge(graphdef, state)(x))
+    cost = run.lower(state, jax.ShapeDtypeStruct(x_shape, jnp.float32)).cost_analysis()
+    if isinstance(cost, list | tuple):  # older JAX: one dict per device
+        cost = cost[0]
+    return float(cost.get("flops", 0.0))
+
+
+def bench_jax(name: str, *, in_channels: int, size: int, batches, timing) -> dict:
+    model, size, hmt_config = _jax_model(name, in_channels, size)
+    model.eval()
+    if hmt_config is not None:
+        # Per-part XLA FLOPs plus the scan iterations XLA counts once (summary's docstring).
+        parts, _ = summarize(hmt_config, batch=1)
+        flops = sum(p.flops for p in parts)
+    else:
+        flops = _xla_forward_flops(model, (1, size, size, in_channels))
+    result = {"model": name, "framework": "jax", "image_size": size, "params": count_params(model)}
+    result["forward_gflops_per_image"] = flops / 1e9
+    key = jax.random.key(0)
+    forward = nnx.jit(lambda m, x: m(x))
+    for b in batches:
+        x = jax.random.normal(key, (b, size, size, in_channels), jnp.float32)
+        first, med = timed(lambda x=x: jax.block_until_ready(forward(model, x)), **timing)
+        result[f"b{b}"] = {"forward_ms": 1e3 * med, "forward_compile_s": first - med}
+
+    model.train()
+    optimizer = nnx.Optimizer(model, optax.adam(1e-3), wrt=nnx.Param)
+
+    @nnx.jit(donate_argnums=(0, 1))
+    def train_step(model, optimizer, x, target):
+        loss, grads = nnx.value_and_grad(lambda m: grasp_loss(m(x), target))(model)
+        optimizer.update(model, grads)
+        return loss
+
+    for b in batches:
+        x = jax.random.normal(key, (b, size, size, in_channels), jnp.float32)
+        target = jax.random.uniform(key, (b, size, size, 4), jnp.float32, -1.0, 1.0)
+        first, med = timed(
+            lambda x=x, t=target: jax.block_until_ready(train_step(model, optimizer, x, t)),
+            **timing,
+        )
+        result[f"b{b}"].update(
+            train_step_ms=1e3 * med, train_images_per_s=b / med, train_compile_s=first - med
+        )
+    return result
+
+
+# --------------------------------------------------------------------------- torch
+
+
+def bench_torch(*, in_channels: int, size: int, batches, timing) -> dict:
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import torch_grconvnet as tg
+
+    check = tg.check_same_function(size=64, in_channels=in_channels)
+    torch.manual_seed(0)
+    model = tg.GRConvNet(in_channels).eval()
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+        model(torch.zeros(1, in_channels, size, size))
+    result = {
+        "model": "torch_grconvnet",
+        "framework": f"torch {torch.__version__}",
+        "torch_threads": torch.get_num_threads(),
+        "image_size": size,
+        "params": tg.num_params(model),
+        "forward_gflops_per_image": counter.get_total_flops() / 1e9,
+        "same_function_check": check,
+    }
+    for b in batches:
+        x = torch.randn(b, in_channels, size, size)
+
+        def fwd(x=x):
+            with torch.inference_mode():
+                model(x)
+
+        first, med = timed(fwd, **timing)
+        result[f"b{b}"] = {"forward_ms": 1e3 * med, "forward_compile_s": first - med}
+    model.train()
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    for b in batches:
+        x = torch.randn(b, in_channels, size, size)
+        target = torch.rand(b, 4, size, size) * 2 - 1
+
+        def step(x=x, target=target):
+            optimizer.zero_grad(set_to_none=True)
+            loss = tg.grasp_loss(model(x), target)
+            loss.backward()
+            optimizer.step()
+
+        first, med = timed(step, **timing)
+        result[f"b{b}"].update(
+            train_step_ms=1e3 * med, train_images_per_s=b / med, train_compile_s=first - med
+        )
+    return result
+
+
+# --------------------------------------------------------------------------- GR-ConvNet layers
+
+
+def bench_grconvnet_layers(*, in_channels: int, size: int, batch: int) -> list[dict]:
+    """Per-layer backward of GR-ConvNet in JAX (input and kernel gradients apart) and torch.
+
+    Why: JAX's GR-ConvNet train step is much slower than torch's on the CPU while its forward
+    is not; this finds the layers. Each figure is one call after a first (compiling) one.
+    """
+    import torch
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import torch_grconvnet as tg
+
+    from hmt_jax.models.grconvnet import GRConvNet
+
+    jm, tm = GRConvNet(in_channels, rngs=nnx.Rngs(0)), tg.GRConvNet(in_channels)
+    q = size // 4  # after the two stride-2 convs; each transposed conv: (n-1)s - 2p + k + op
+    layers = [
+        ("conv1 9x9", in_channels, size),
+        ("res[0].conv1 3x3", 4 * 32, q),
+        ("conv4 4x4 T s2", 4 * 32, q),
+        ("conv5 4x4 T s2", 2 * 32, 2 * q + 1),
+        ("conv6 9x9 T", 32, 4 * q + 1),
+    ]
+    once = dict(min_time=0.0, min_repeats=1, max_repeats=1, extra_warmup=False)
+    rows = []
+    for name, c, n in tqdm(layers, desc="grconvnet layers", unit="layer"):
+        path = name.split(" ")[0].replace("[0]", ".0").split(".")
+        jl, tl = jm, tm
+        for part in path:
+            jl = jl[int(part)] if part.isdigit() else getattr(jl, part)
+            tl = tl[int(part)] if part.isdigit() else getattr(tl, part)
+        graphdef, state = nnx.split(jl)
+        x = jax.random.normal(jax.random.key(0), (batch, n, n, c), jnp.float32)
+
+        def loss(state, x, graphdef=graphdef):
+            return jnp.sum(nnx.merge(graphdef, state)(x) ** 2)
+
+        row = {"layer": name, "input": [batch, n, n, c]}
+        for key, argnums in (("jax_dinput_ms", 1), ("jax_dkernel_ms", 0)):
+            g = jax.jit(jax.grad(loss, argnums=argnums))
+            _, med = timed(lambda g=g, s=state, x=x: jax.block_until_ready(g(s, x)), **once)
+            row[key] = 1e3 * med
+        xt = torch.randn(batch, c, n, n, requires_grad=True)
+
+        def torch_step(tl=tl, xt=xt):
+            tl.zero_grad(set_to_none=True)
+            (tl(xt) ** 2).sum().backward()
+
+        _, med = timed(torch_step, **once)
+        row["torch_backward_ms"] = 1e3 * med  # forward + input and weight gradients
+        rows.append(row)
+        tqdm.write(json.dumps(row))
+    return rows
+
+
+# --------------------------------------------------------------------------- table
+
+
+def format_table(results: list[dict], batches) -> str:
+    head = ["Model", "Framework", "px", "Params", "GFLOPs/img"]
+    for b in batches:
+        head += [f"fwd ms b{b}", f"train img/s b{b}"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in results:
+        cells = [
+            NAMES[r["model"]],
+            r["framework"].split(" ")[0],
+            str(r["image_size"]),
+            f"{r['params'] / 1e6:.2f} M",
+            f"{r['forward_gflops_per_image']:.2f}",
+        ]
+        for b in batches:
+            cells += [f"{r[f'b{b}']['forward_ms']:.1f}", f"{r[f'b{b}']['train_images_per_s']:.2f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS)
+    p.add_argument("--batches", nargs="+", type=int, default=[1, 8])
+    p.add_argument("--size", type=int, default=224)
+    p.add_argument("--in-channels", type=int, default=4)
+    p.add_argument("--min-time", type=float, default=2.0, help="seconds of timed calls, at least")
+    p.add_argument("--min-repeats", type=int, default=3)
+    p.add_argument("--max-repeats", type=int, default=20)
+    p.add_argument(
+        "--grconvnet-layers",
+        action="store_true",
+        help="only time GR-ConvNet's layer gradients, JAX vs torch, at the largest --batches",
+    )
+    p.add_argument("--json", type=Path, help="write the results here")
+    args = p.parse_args(argv)
+    timing = dict(
+        min_time=args.min_time, min_repeats=args.min_repeats, max_repeats=args.max_repeats
+    )
+
+    models = list(args.models)
+    if "torch_grconvnet" in models:
+        try:
+            import torch  # noqa: F401
+        except ImportError:
+            print("torch not installed: skipping torch_grconvnet (pip install torch)")
+            models.remove("torch_grconvnet")
+    machine = {
+        "cpu": cpu_model(),
+        "cores": os.cpu_count(),
+        "backend": jax.default_backend(),
+        "device": str(jax.devices()[0].device_kind),
+        "jax": jax.__version__,
+    }
+    print(f"machine: {machine}")
+    if args.grconvnet_layers:
+        rows = bench_grconvnet_layers(
+            in_channels=args.in_channels, size=args.size, batch=max(args.batches)
+        )
+        print(
+            "| layer | input (B, H, W, C) | JAX d/dinput ms | JAX d/dkernel ms | torch fwd+bwd ms |"
+        )
+        print("|---|---|---|---|---|")
+        for r in rows:
+            print(
+                f"| {r['layer']} | {tuple(r['input'])} | {r['jax_dinput_ms']:.0f} | "
+                f"{r['jax_dkernel_ms']:.0f} | {r['torch_backward_ms']:.0f} |"
+            )
+        _write_json(args.json, argv, machine, rows)
+        return 0
+    results = []
+    for name in tqdm(models, desc="compare_bench", unit="model"):
+        kw = dict(in_channels=args.in_channels, size=args.size, batches=args.batches, timing=timing)
+        r = bench_torch(**kw) if name == "torch_grconvnet" else bench_jax(name, **kw)
+        results.append(r)
+        tqdm.write(json.dumps(r))
+    print(format_table(results, args.batches))
+    _write_json(args.json, argv, machine, results)
+    return 0
+
+
+def _write_json(path: Path | None, argv, machine: dict, results: list[dict]) -> None:
+    if path is None:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    command = "python benchmarks/compare_bench.py " + " ".join(argv or sys.argv[1:])
+    payload = {"command": command.strip(), "machine": machine, "results": results}
+    path.write_text(json.dumps(payload, indent=2))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
