@@ -47,6 +47,10 @@ def load_model(checkpoint: str | Path, config: Config | None = None):
             preset=saved.preset,
             modality=saved.modality,
             image_size=saved.image_size,
+            use_cnn=saved.use_cnn,
+            use_transformer=saved.use_transformer,
+            use_mamba=saved.use_mamba,
+            use_skips=saved.use_skips,
         )
     )
     model = build_model(config, rngs=nnx.Rngs(0))
