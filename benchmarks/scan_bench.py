@@ -16,8 +16,9 @@ block_until_ready; ns per state update (B K d_inner N L); XLA's buffer assignmen
   all cores), ``exp_loop`` the same count of exps issued as a sequential scan issues them
   (one (B, K d, N) slab per loop step, one thread): the bound for any scan on XLA:CPU;
 * a naive PyTorch loop equal to mamba's ``selective_scan_ref`` (if torch is installed),
-  timed at L = --torch-length (196) when that is smaller than the case's L and scaled
-  linearly in L (the table says when it was scaled). The forward is O(L) Python steps;
+  timed at L = --torch-length (196), or less to stay under --torch-updates state updates,
+  when that is smaller than the case's L and scaled linearly in L (the table says when it
+  was scaled). The forward is O(L) Python steps;
   its autograd backward grows faster than L (every ``deltaA[:, :, i]`` backward writes a
   full-size gradient), so the linear scaling flatters torch;
 * on a GPU, a copy kernel's bandwidth, against the scan's minimal bytes (read u, delta,
@@ -233,13 +234,24 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--quick", action="store_true", help="stage 1, batch 1, 3 repeats")
     p.add_argument("--torch-length", type=int, default=196, help="L of the torch loop")
+    p.add_argument(
+        "--torch-updates", type=int, default=1 << 23,
+        help="cap the torch loop's L at this many state updates (its backward grows ~L^2)",
+    )  # fmt: skip
     p.add_argument("--no-torch", action="store_true")
     p.add_argument(
         "--max-gb", type=float, default=6.0,
         help="skip a case whose compiled program needs more memory than this",
     )  # fmt: skip
     p.add_argument("--json", type=Path, default=None, help="write the results here")
+    p.add_argument(
+        "--markdown", type=Path, default=None,
+        help="print the tables of a --json file as markdown (no benchmarking)",
+    )  # fmt: skip
     args = p.parse_args(argv)
+    if args.markdown:
+        print_markdown(json.loads(args.markdown.read_text()))
+        return 0
     if args.quick:
         args.stages, args.batches, args.repeats = [1], [1], 3
 
@@ -278,6 +290,7 @@ def main(argv=None) -> int:
         case["exp_loop_cpu_ms"] = exp["exp_loop_cpu"] * 1e3
         if not args.no_torch:
             tl = min(args.torch_length, length)
+            tl = max(8, min(tl, args.torch_updates // (b * K * d * N)))
             tf, tb = torch_loop_times(b, d, tl, max(1, args.repeats // 2))
             case["torch_L"] = tl
             case["torch_fwd_ms"] = tf * length / tl * 1e3
@@ -385,6 +398,48 @@ def print_table(info, results):
             f"{_f(100 * r['fwd_over_copy_bw'] if 'fwd_over_copy_bw' in r else None, '7.0f')}"
             + ("  (interpreted)" if "note" in r else "")
         )
+
+
+def print_markdown(data):
+    """The results of a --json file as one markdown table per (stage, batch)."""
+    info, results = data["info"], data["results"]
+    print(f"`{info['command']}` — {info['cpu']}, {info['cores']} cores, jax {info['jax']}\n")
+    last = None
+    for r in results:
+        if (r["stage"], r["batch"]) != last:
+            last = (r["stage"], r["batch"])
+            torch = ""
+            if "torch_fwd_ms" in r:
+                scaled = f", scaled from L={r['torch_L']}" if r["torch_L"] < r["L"] else ""
+                torch = (
+                    f"; torch loop {r['torch_fwd_ms']:.0f} ms fwd, "
+                    f"{r['torch_fwd_bwd_ms']:.0f} ms fwd+bwd{scaled}"
+                )
+            copy = f"; copy {r['copy_GBps']:.1f} GB/s" if "copy_GBps" in r else ""
+            print(
+                f"\n**Stage {r['stage']}, B={r['batch']}** (L={r['L']}, K={r['K']}, "
+                f"d={r['d_inner']}, N={r['N']}: {r['updates'] / 1e6:.1f} M state updates; "
+                f"exp limit {r['exp_all_ms']:.1f} ms all cores / {r['exp_loop_ms']:.1f} ms "
+                f"per-step loop{copy}{torch})\n"
+            )
+            print(
+                "| impl | fwd ms | ns/upd | fwd / exp | fwd+bwd ms | ns/upd | fwd+bwd / fwd "
+                "| vs torch fwd | vs torch fwd+bwd | MB fwd | MB fwd+bwd |"
+            )
+            print("| --- |" + " ---: |" * 10)
+        if "skipped" in r:
+            print(f"| {r['impl']} | skipped: {r['skipped']} |" + " |" * 9)
+            continue
+        name = r["impl"] + (" (interpreted)" if "note" in r else "")
+        cells = [
+            f"{r['fwd_ms']:.1f}", f"{r['fwd_ns_per_update']:.2f}",
+            f"{r['fwd_over_exp_all']:.2f}", f"{r['fwd_bwd_ms']:.1f}",
+            f"{r['fwd_bwd_ns_per_update']:.2f}", f"{r['bwd_ratio']:.2f}",
+            _f(r.get("torch_fwd_speedup"), ".0f").strip() + "x",
+            _f(r.get("torch_fwd_bwd_speedup"), ".0f").strip() + "x",
+            _f(r.get("mem_fwd_MB"), ".0f").strip(), _f(r.get("mem_fwd_bwd_MB"), ".0f").strip(),
+        ]  # fmt: skip
+        print(f"| {name} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":
