@@ -70,7 +70,9 @@ class Fixture:
         try:
             return self.arrays[key]
         except KeyError:
-            raise FixtureError(f"{self.path}: missing entry {key!r} for kind {self.kind!r}") from None
+            raise FixtureError(
+                f"{self.path}: missing entry {key!r} for kind {self.kind!r}"
+            ) from None
 
     def __contains__(self, key: str) -> bool:
         return key in self.arrays
@@ -113,9 +115,10 @@ def scale_error(got, want) -> float:
         return float("inf")
     if want.size == 0:
         return 0.0
-    if not (np.all(np.isfinite(got) == np.isfinite(want)) and np.array_equal(
-        np.isnan(got), np.isnan(want)
-    )):
+    if not (
+        np.all(np.isfinite(got) == np.isfinite(want))
+        and np.array_equal(np.isnan(got), np.isnan(want))
+    ):
         return float("inf")
     fin = np.isfinite(want)
     if not fin.any():
