@@ -20,7 +20,10 @@ Why the chunk slicing instead of transposing whole arrays to time-major: every f
 ``(B, D, L)`` buffer costs page faults and a memory pass, which on the CPUs we measured is
 comparable to the scan itself (docs/scan.md); here the only full-size buffers are the
 result and the gradients. The state keeps ``Dg`` (channels within a group) minor, so every
-step is vectorised over contiguous channels and the sums over N are plain vector adds.
+step is vectorised over contiguous channels; the sums over N and over channels are
+``einsum`` contractions, which XLA lowers to dots (a minor-axis reduction of length 16 was
+several times slower). The backward runs in tiles of (batch, group) problems when the
+state is large (``BWD_TILE_FLOATS``), so that a tile's working set stays in L2.
 """
 
 from __future__ import annotations
