@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import sys
 import time
@@ -42,6 +41,7 @@ from hmt_jax.models.grconvnet import build_baseline
 from hmt_jax.models.hmt import HMT, HMTConfig
 from hmt_jax.models.loss import grasp_loss
 from hmt_jax.models.summary import count_params, summarize
+from hmt_jax.tools.machine import cpu_model  # noqa: E402
 
 MODELS = ("hmt_paper", "hmt_small", "hmt_tiny", "grconvnet", "ggcnn2", "torch_grconvnet")
 NAMES = {
@@ -52,16 +52,6 @@ NAMES = {
     "ggcnn2": "GG-CNN2",
     "torch_grconvnet": "GR-ConvNet (PyTorch)",
 }
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def timed(

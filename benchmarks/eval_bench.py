@@ -31,7 +31,6 @@ quiet machine would take. ``--noise`` uses white-noise maps (an untrained networ
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -44,6 +43,7 @@ from hmt_jax.grasp.geometry import grasp_to_points, rect_angle
 from hmt_jax.grasp.iou import rect_iou
 from hmt_jax.grasp.match import detection_points, match_grasps
 from hmt_jax.grasp.postprocess import detect_grasps, post_process
+from hmt_jax.tools.machine import cpu_model  # noqa: E402
 
 CHUNK = 32  # maps per evaluation batch
 
@@ -297,17 +297,6 @@ def agreement(args):
         f"{diff1}, top-5 in {diff5}; maps the float32 bound cannot decide (top-5; 'close': a "
         f"comparison within the bound, 'crowded': > 32 possible maxima): {_recomputed(raw, 5)}"
     )
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def main(argv=None):

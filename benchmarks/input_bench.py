@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import sys
 import time
@@ -34,16 +33,7 @@ sys.path.insert(0, str(REPO))
 from hmt_jax.data import make_task, train_dataset  # noqa: E402
 from hmt_jax.data.transforms import PROTOCOLS  # noqa: E402
 from hmt_jax.grasp.geometry import grasp_to_points  # noqa: E402
-
-
-def cpu_name() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
+from hmt_jax.tools.machine import cpu_model  # noqa: E402
 
 
 def time_stream(make_iter, batch_size: int, batches: int, repeats: int) -> float:
@@ -259,7 +249,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     args.datasets = args.datasets.split(",")
     args.presets = [s for s in args.presets.split(",") if s]
-    print(f"machine: {cpu_name()}, {os.cpu_count()} CPUs (shared with other jobs)")
+    print(f"machine: {cpu_model()}, {os.cpu_count()} CPUs (shared with other jobs)")
     print(
         f"batch {args.batch_size}, {args.batches} batches x {args.repeats} repeats, in-process "
         "grain pipeline (4 reader threads)"

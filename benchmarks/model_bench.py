@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import sys
 import time
@@ -35,16 +34,7 @@ from tqdm import tqdm
 from hmt_jax.models import HMT, HMTConfig, grasp_loss
 from hmt_jax.models.summary import count_params
 from hmt_jax.ops import IMPLS, auto_impl
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+from hmt_jax.tools.machine import cpu_model  # noqa: E402
 
 
 def _median_seconds(fn, repeats: int) -> tuple[float, float]:

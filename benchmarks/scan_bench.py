@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import platform
 import statistics
 import subprocess
 import sys
@@ -127,16 +126,7 @@ import jax.numpy as jnp  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hmt_jax.ops import IMPLS, auto_impl, selective_scan  # noqa: E402
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+from hmt_jax.tools.machine import cpu_model  # noqa: E402
 
 
 def timeit(fn, *args, repeats: int, warmup: int = 1) -> float:
@@ -262,7 +252,7 @@ def main(argv=None) -> int:
     info = {
         "backend": backend,
         "device": getattr(device, "device_kind", str(device)),
-        "cpu": cpu_name(),
+        "cpu": cpu_model(),
         "cores": jax.local_device_count() if backend != "cpu" else __import__("os").cpu_count(),
         "jax": jax.__version__,
         "auto": auto_impl(),
