@@ -26,7 +26,7 @@ from hmt_jax.grasp.geometry import grasp_to_points
 
 def load_model(checkpoint: str | Path, config: Config | None = None):
     """-> (model in eval mode, config) from a checkpoint dir (a manager dir or a step dir)."""
-    from hmt_jax.train_lib import build_model, build_optimizer
+    from hmt_jax.train_lib import init_state, restore_checkpoint
 
     checkpoint = Path(checkpoint).absolute()
     if (checkpoint / "meta").is_dir() or (checkpoint / "state").is_dir():
@@ -53,13 +53,9 @@ def load_model(checkpoint: str | Path, config: Config | None = None):
             use_skips=saved.use_skips,
         )
     )
-    model = build_model(config, rngs=nnx.Rngs(0))
-    optimizer = build_optimizer(model, config)
-    graphdef, state = nnx.split((model, optimizer))
+    graphdef, state = init_state(config)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
-    restored = manager.restore(
-        step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
-    )["state"]
+    restored, _, _ = restore_checkpoint(manager, abstract, step, with_data=False)
     model, _ = nnx.merge(graphdef, restored)
     model.eval()
     return model, config

@@ -71,6 +71,12 @@ def build_optimizer(model: nnx.Module, config: Config) -> nnx.Optimizer:
     return nnx.Optimizer(model, optax.adam(config.lr), wrt=nnx.Param)
 
 
+def init_state(config: Config, seed: int = 0):
+    """-> (graphdef, state) of a fresh (model, optimiser) pair for ``config``."""
+    model = build_model(config, rngs=nnx.Rngs(seed))
+    return nnx.split((model, build_optimizer(model, config)))
+
+
 def make_train_step(graphdef):
     """One Adam step on a batch; a non-finite loss or gradient leaves the state untouched.
 
@@ -214,9 +220,7 @@ def train_fold(config: Config, workdir: str | Path, data) -> dict:
             "devices it is sharded over"
         )
 
-    model = build_model(config, rngs=nnx.Rngs(config.seed))
-    optimizer = build_optimizer(model, config)
-    graphdef, state = nnx.split((model, optimizer))
+    graphdef, state = init_state(config, config.seed)
     state = parallel.replicate(state, mesh)
 
     train_step = jax.jit(make_train_step(graphdef), donate_argnums=0)
