@@ -1,6 +1,10 @@
-"""Export a trained model as a self-contained ``jax.export`` artifact.
+"""Export a trained model as a self-contained ``jax.export`` artifact (or ONNX).
 
     python -m hmt_jax.export --checkpoint runs/synthetic_grasp/best --out model.hmt
+    python -m hmt_jax.export --checkpoint runs/synthetic_grasp/best --out model.onnx
+
+The format follows the suffix of ``--out`` (``.onnx``: ONNX through jax2onnx, see
+``hmt_jax.export_onnx``; anything else: ``.hmt``), or ``--format``.
 
 The ``.hmt`` file is a zip of ``meta.json`` (input size, modality, channel order,
 normalisation, top-k) and ``model.jaxexport``: the serialized StableHLO of
@@ -41,8 +45,13 @@ def normalisation_info(modality: str) -> dict:
     }
 
 
-def inference_fn(model, num_grasps: int = 1):
-    """model (eval mode) -> pure function image -> dict of maps and grasps (see module doc)."""
+def inference_fn(model, num_grasps: int = 1, scan_impl: str | None = None):
+    """model (eval mode) -> pure function image -> dict of maps and grasps (see module doc).
+
+    ``scan_impl`` (a ``hmt_jax.ops.IMPLS`` name) replaces the model's selective-scan
+    implementation in the traced copy only; every impl computes the same recurrence, and the
+    ONNX export needs one that converts (``hmt_jax.export_onnx``).
+    """
     from flax import nnx
 
     from hmt_jax import grasp_jax
@@ -51,6 +60,10 @@ def inference_fn(model, num_grasps: int = 1):
 
     def infer(image):
         m = nnx.merge(graphdef, state)
+        if scan_impl is not None:
+            for _, module in nnx.iter_modules(m):
+                if hasattr(module, "scan_impl"):
+                    module.scan_impl = scan_impl
         pred = m(image)  # (B, S, S, 4)
         q, angle, width = grasp_jax.post_process(pred)
         grasps = grasp_jax.detect_grasps(q, angle, width, num_peaks=num_grasps)
@@ -135,19 +148,34 @@ def load_exported(path: str | Path):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--checkpoint", required=True, help="checkpoint folder, e.g. RUN/best")
-    p.add_argument("--out", required=True, help="output .hmt file")
+    p.add_argument("--out", required=True, help="output file: .hmt (jax.export) or .onnx")
+    p.add_argument(
+        "--format", choices=("hmt", "onnx"), help="default: onnx for a .onnx --out, else hmt"
+    )
     p.add_argument("--num-grasps", type=int, default=1)
-    p.add_argument("--platforms", default="cpu,cuda", help="comma-separated lowering targets")
+    p.add_argument("--platforms", default="cpu,cuda", help="hmt: comma-separated lowering targets")
+    p.add_argument("--batch", type=int, default=1, help="onnx: the (fixed) batch size")
+    p.add_argument(
+        "--scan-impl", default="reference", help="onnx: selective scan to export (reference|fused)"
+    )
     args = p.parse_args(argv)
+    fmt = args.format or ("onnx" if Path(args.out).suffix.lower() == ".onnx" else "hmt")
     from hmt_jax.evaluate_lib import load_model
 
     model, config = load_model(args.checkpoint)
-    out = export_model(
-        model, config, args.out, args.num_grasps, platforms=tuple(args.platforms.split(","))
-    )
+    if fmt == "onnx":
+        from hmt_jax.export_onnx import export_onnx
+
+        out = export_onnx(
+            model, config, args.out, args.num_grasps, batch=args.batch, scan_impl=args.scan_impl
+        )
+    else:
+        out = export_model(
+            model, config, args.out, args.num_grasps, platforms=tuple(args.platforms.split(","))
+        )
     size = out.stat().st_size / 2**20
     print(
-        f"wrote {out} ({size:.1f} MiB): {config.model}/{config.preset}, "
+        f"wrote {out} ({fmt}, {size:.1f} MiB): {config.model}/{config.preset}, "
         f"{config.image_size}px x {config.in_channels}ch ({config.modality})"
     )
     return 0

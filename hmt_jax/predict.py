@@ -2,6 +2,7 @@
 
     from hmt_jax.predict import GraspPredictor, CameraModel
     predictor = GraspPredictor.from_export("model.hmt")       # or .from_checkpoint("RUN/best")
+    predictor = GraspPredictor.from_onnx("model.onnx")        # onnxruntime, no jax needed
     grasps = predictor.predict(rgb=rgb, depth=depth)            # pixels of the input image
     cam = CameraModel(fx=615.0, fy=615.0, cx=320.0, cy=240.0, cam_to_base=T)  # T: (4, 4)
     g = predictor.to_robot(grasps, depth, cam)[0]               # best grasp, robot frame
@@ -84,6 +85,16 @@ class GraspPredictor:
         from hmt_jax.export import load_exported
 
         call, meta = load_exported(path)
+        return cls(call, meta)
+
+    @classmethod
+    def from_onnx(cls, path: str | Path, threads: int | None = None) -> GraspPredictor:
+        """From an ONNX export (``hmt_jax.export_onnx``), run by onnxruntime; no jax needed."""
+        from hmt_jax.export_onnx import load_onnx
+
+        call, meta = load_onnx(path, threads=threads)
+        if meta["batch"] != 1:
+            raise ValueError(f"{path}: exported for batch {meta['batch']}; predict needs batch 1")
         return cls(call, meta)
 
     @classmethod
