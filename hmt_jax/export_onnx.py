@@ -37,6 +37,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -125,7 +126,9 @@ def convert(model, config, num_grasps: int = 1, batch: int = 1, scan_impl=DEFAUL
         return tuple(out[k] for k in OUTPUTS)
 
     shape = (batch, config.image_size, config.image_size, config.in_channels)
-    with _quiet_plugin_imports(), _edge_pad_for_conversion():
+    with _quiet_plugin_imports(), _edge_pad_for_conversion(), warnings.catch_warnings():
+        # jax2onnx's flax plugins still read ``Variable.value``; nothing for us to act on.
+        warnings.simplefilter("ignore", DeprecationWarning)
         proto = to_onnx(
             fn, [shape], model_name="hmt_grasp", input_names=["image"], output_names=OUTPUTS
         )
