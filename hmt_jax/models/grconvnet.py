@@ -9,7 +9,11 @@ terms); weights are Xavier-uniform as both references initialise them.
 
 torch ``ConvTranspose2d(k, stride s, padding p, output_padding op)`` is a transposed
 convolution with explicit padding ``(k - 1 - p, k - 1 - p + op)`` on each spatial axis and a
-flipped kernel, which ``nnx.ConvTranspose(transpose_kernel=True)`` expresses exactly.
+flipped kernel, which ``nnx.ConvTranspose(transpose_kernel=True)`` expresses exactly
+(``conv_transpose_reference``). Our ``ConvTranspose`` keeps that layer's parameters but
+computes it as ``conv_transpose``: s*s ordinary stride-1 convolutions whose outputs are
+interleaved, because XLA on the CPU takes the kernel gradient of the input-dilated convolution
+``lax.conv_transpose`` emits ~60x slower than torch (jax-ml/jax#31662).
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from flax import nnx
+from jax import lax
 
 from hmt_jax.models.conv import BatchNorm
 
@@ -36,17 +41,87 @@ def _conv(cin, cout, k, *, stride=1, padding=0, dilation=1, rngs):
     )
 
 
+_DN = ("NHWC", "HWIO", "NHWC")
+
+
+def conv_transpose_reference(x: jax.Array, kernel: jax.Array, stride: int, padding) -> jax.Array:
+    """Transposed convolution as ``nnx.ConvTranspose(transpose_kernel=True)`` computes it.
+
+    x: (B, H, W, C_in); kernel: (k, k, C_out, C_in), the kernel of the forward convolution this
+    transposes; padding: ((lo, hi), (lo, hi)) applied to the stride-dilated input.
+    Returns (B, (H - 1) s + 1 + lo + hi - k + 1, same for W, C_out)."""
+    return lax.conv_transpose(
+        x, kernel, (stride, stride), padding, transpose_kernel=True, dimension_numbers=_DN
+    )
+
+
+def _phases(n: int, k: int, s: int, lo: int, hi: int):
+    """Per output phase r (outputs o = s q + r) of one axis: (first tap j0, input offset d).
+
+    The dilated, padded input is nonzero at m = lo + s i only, so output o = s q + r sees taps
+    j = j0 + s t with j0 = (lo - r) mod s, reading x[q + d + t] with d = (r + j0 - lo) / s."""
+    out = (n - 1) * s + 1 + lo + hi - k + 1
+    return out, [((lo - r) % s, (r + (lo - r) % s - lo) // s) for r in range(s)]
+
+
+def conv_transpose(x: jax.Array, kernel: jax.Array, stride: int, padding) -> jax.Array:
+    """``conv_transpose_reference`` as s*s stride-1 convolutions, one per output phase.
+
+    Same shapes as the reference. Each phase convolves x (zero-padded so that every phase
+    yields ceil(out / s) rows and columns) with its taps of the flipped kernel; interleaving by
+    reshape and cropping gives the output. No multiplication by inserted zeros and no dilated
+    convolution, so the kernel gradient is an ordinary one; the padding is a separate lax.pad
+    because XLA's CPU kernel gradient of a convolution with asymmetric padding is slow too."""
+    s = stride
+    b, h, w, _ = x.shape
+    k = kernel.shape[0]
+    fwd = jnp.flip(kernel, (0, 1)).swapaxes(2, 3)  # (k, k, C_in, C_out)
+    oh, ph_h = _phases(h, k, s, *padding[0])
+    ow, ph_w = _phases(w, k, s, *padding[1])
+    nh, nw = -(-oh // s), -(-ow // s)
+    rows = []
+    for j0h, dh in ph_h:
+        kh = len(range(j0h, k, s))
+        cols = []
+        for j0w, dw in ph_w:
+            kw = len(range(j0w, k, s))
+            pad_h = (-dh, nh + kh - 1 - h + dh, 0)  # lax.pad crops where negative
+            pad_w = (-dw, nw + kw - 1 - w + dw, 0)
+            xp = lax.pad(x, jnp.zeros((), x.dtype), ((0, 0, 0), pad_h, pad_w, (0, 0, 0)))
+            taps = fwd[j0h::s, j0w::s]  # (kh, kw, C_in, C_out)
+            cols.append(lax.conv_general_dilated(xp, taps, (1, 1), "VALID", dimension_numbers=_DN))
+        rows.append(jnp.stack(cols, axis=3))  # (B, nh, nw, s, C_out)
+    y = jnp.stack(rows, axis=2).reshape(b, nh * s, nw * s, -1)  # (B, nh, s, nw, s, C_out) flat
+    return y[:, :oh, :ow]
+
+
+class ConvTranspose(nnx.Module):
+    """torch ``ConvTranspose2d(cin, cout, k, stride, padding, output_padding)``, channels-last.
+
+    Parameters as ``nnx.ConvTranspose(transpose_kernel=True)`` (``kernel`` (k, k, cout, cin),
+    ``bias`` (cout,), drawn in the same order), so checkpoints and torch weight copies carry
+    over. x (B, H, W, cin) -> (B, (H - 1) stride - 2 padding + k + output_padding, ..., cout)."""
+
+    def __init__(self, cin, cout, k, *, stride, padding, output_padding=0, rngs: nnx.Rngs):
+        if not 0 <= padding <= k - 1:
+            raise ValueError(f"ConvTranspose: padding={padding} must be in [0, k - 1 = {k - 1}]")
+        if not 0 <= output_padding < stride:
+            raise ValueError(
+                f"ConvTranspose: output_padding={output_padding} must be in [0, stride={stride})"
+            )
+        lo, hi = k - 1 - padding, k - 1 - padding + output_padding
+        self.stride, self.padding = stride, ((lo, hi), (lo, hi))
+        self.kernel = nnx.Param(xavier(rngs.params(), (k, k, cout, cin)))
+        self.bias = nnx.Param(nnx.initializers.zeros(rngs.params(), (cout,)))
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        y = conv_transpose(x, self.kernel[...], self.stride, self.padding)
+        return y + self.bias[...]
+
+
 def _deconv(cin, cout, k, *, stride, padding, output_padding=0, rngs):
-    lo, hi = k - 1 - padding, k - 1 - padding + output_padding
-    return nnx.ConvTranspose(
-        cin,
-        cout,
-        (k, k),
-        strides=(stride, stride),
-        padding=((lo, hi), (lo, hi)),
-        transpose_kernel=True,
-        kernel_init=xavier,
-        rngs=rngs,
+    return ConvTranspose(
+        cin, cout, k, stride=stride, padding=padding, output_padding=output_padding, rngs=rngs
     )
 
 
