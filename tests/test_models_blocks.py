@@ -22,7 +22,13 @@ from hmt_jax.models.swin import (
     window_partition,
     window_reverse,
 )
-from hmt_jax.models.vmamba import SS2D, VSSBlock, load_torch_ss2d
+from hmt_jax.models.vmamba import (
+    SS2D,
+    VSSBlock,
+    depthwise_conv,
+    depthwise_conv_reference,
+    load_torch_ss2d,
+)
 from hmt_jax.tools.parity import check_file, load_fixture
 
 BLOCK_FIXTURES = [
@@ -271,3 +277,31 @@ def test_ss2d_and_vss_shapes_any_spatial_size():
     # A single position (L = 1) is a valid scan: finite output.
     y = run(blk, jax.random.normal(jax.random.key(0), (3, 1, 1, 16)))
     assert bool(jnp.all(jnp.isfinite(y)))
+
+
+@pytest.mark.parametrize(
+    "shape,k,bias",
+    [((2, 7, 5, 6), 3, True), ((1, 8, 8, 3), 5, False), ((3, 1, 4, 2), 3, True)],
+    ids=["odd-3x3", "5x5-nobias", "one-row"],
+)
+def test_depthwise_conv_matches_grouped_conv(shape, k, bias):
+    """The shift-and-add depthwise conv SS2D uses equals XLA's grouped convolution, output
+    and gradients of x, kernel and bias. Both sum the same k*k float32 products in another
+    order: 1e-5 of scale is the project's float32 parity bound (observed ~1e-7)."""
+    kx, kk, kb, kc = jax.random.split(jax.random.key(0), 4)
+    x = jax.random.normal(kx, shape)
+    kernel = jax.random.normal(kk, (k, k, 1, shape[-1]))
+    b = jax.random.normal(kb, (shape[-1],)) if bias else None
+    cot = jax.random.normal(kc, shape)
+
+    def loss(fn):
+        return lambda x, w, b: jnp.sum(fn(x, w, b) * cot)
+
+    out, ref = depthwise_conv(x, kernel, b), depthwise_conv_reference(x, kernel, b)
+    assert out.shape == ref.shape == shape
+    np.testing.assert_allclose(out, ref, atol=1e-5 * float(jnp.abs(ref).max()))
+    argnums = (0, 1, 2) if bias else (0, 1)
+    got = jax.grad(loss(depthwise_conv), argnums)(x, kernel, b)
+    want = jax.grad(loss(depthwise_conv_reference), argnums)(x, kernel, b)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w, atol=1e-5 * float(jnp.abs(w).max()))

@@ -46,6 +46,34 @@ from hmt_jax.ops import cross_merge, cross_scan, selective_scan
 K = 4  # scan directions: row-major, column-major, and both reversed
 
 
+def depthwise_conv_reference(x: jax.Array, kernel: jax.Array, bias: jax.Array | None) -> jax.Array:
+    """Depthwise 'same' convolution, stride 1, odd k: x (B, H, W, E), kernel (k, k, 1, E)
+    (nnx.Conv's layout with feature_group_count=E), bias (E,) -> (B, H, W, E). XLA's grouped
+    convolution: the twin ``depthwise_conv`` is tested against."""
+    p = (kernel.shape[0] - 1) // 2
+    y = jax.lax.conv_general_dilated(
+        x, kernel, (1, 1), ((p, p), (p, p)),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=x.shape[-1],
+    )  # fmt: skip
+    return y if bias is None else y + bias
+
+
+def depthwise_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array | None) -> jax.Array:
+    """``depthwise_conv_reference`` as k*k shifted multiply-adds. Why: XLA:CPU runs a grouped
+    convolution with one channel per group many times slower than this, forward and
+    backward (benchmarks/depthwise_bench.py, docs/benchmarks.md "Depthwise convolution");
+    the shifts are plain elementwise work that fuses and vectorises."""
+    k = kernel.shape[0]
+    p = (k - 1) // 2
+    h, w = x.shape[1], x.shape[2]
+    xp = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))  # (B, H + 2p, W + 2p, E)
+    y = 0.0 if bias is None else bias
+    for i in range(k):
+        for j in range(k):
+            y = y + xp[:, i : i + h, j : j + w, :] * kernel[i, j, 0]
+    return y
+
+
 def dt_bias_init(
     key, d_inner: int, dt_min: float = 1e-3, dt_max: float = 0.1, floor: float = 1e-4
 ) -> np.ndarray | jax.Array:
@@ -142,7 +170,10 @@ class SS2D(nnx.Module):
         if x.ndim != 4 or x.shape[-1] != self.d_model:
             raise ValueError(f"SS2D expects x of shape (B, H, W, {self.d_model}), got {x.shape}")
         x, z = jnp.split(self.in_proj(x), 2, axis=-1)  # (B, H, W, E) each
-        x = jax.nn.silu(self.conv2d(x))
+        conv = self.conv2d
+        x = jax.nn.silu(
+            depthwise_conv(x, conv.kernel[...], conv.bias[...] if conv.use_bias else None)
+        )
         y = self.core(x.transpose(0, 3, 1, 2)).transpose(0, 2, 3, 1)  # (B, H, W, E)
         y = self.out_norm(y) * jax.nn.silu(z)
         return self.out_proj(y)
