@@ -23,9 +23,10 @@ What jax2onnx 0.17.1 does not convert as it stands, and what is done about it (d
 - The intermediate shape annotations (``value_info``) jax2onnx writes for the top-k step
   are wrong for k > 1 (onnxruntime refuses the graph); they are optional, so they are dropped
   and onnxruntime infers the shapes itself.
-- A symbolic batch dimension fails in the top-k step (integer ``rem`` on a ``(B,)`` value
-  inside ``lax.scan``: "Symbolic dimension 'B' used in a context that requires a constant"),
-  so the batch is fixed at export time (``batch``, default 1).
+- A symbolic batch dimension fails twice ("Symbolic dimension 'B' used in a context that
+  requires a constant"): in the network's bilinear upsampling (jax2onnx's ``jax.image.resize``
+  plugin) and in the top-k step (integer ``rem`` on a ``(B,)`` value inside ``lax.scan``), so
+  the batch is fixed at export time (``batch``, default 1).
 - ``lax.associative_scan`` (scan impl ``associative``/``chunked``) uses ``lax.pad`` with
   interior padding, which jax2onnx rejects; the graph is exported with the ``reference`` scan
   (a plain ``lax.scan`` -> ONNX ``Loop``), which is the oracle the other impls are tested
