@@ -161,27 +161,31 @@ def _chunk_backward(p, st, At, carry, x0, start, size, dout, ypre):
     def recompute(x, inp):
         ut, dtt, bt = inp
         x_new, _ = _step(At, x, dtt, ut, bt)
-        return x_new, x  # the state before the step: the x[l-1] the adjoint needs
+        return x_new, x_new
 
-    x_end, xprev = jax.lax.scan(recompute, x0, (u_t, dt_t, b_t))  # (T, B, G, N, Dg)
+    _, xs = jax.lax.scan(recompute, x0, (u_t, dt_t, b_t))  # states after each step (T, B, G, N, Dg)
+
+    ones = jnp.ones(c_t.shape[1:], jnp.float32)  # (B, G, N)
 
     def reverse(carry, inp):
         g_adj, dA = carry  # g = exp(delta[l+1] A) h[l+1]: (B, G, N, Dg)
-        xp, dtt, ut, bt, ct, dyt = inp
+        xt, dtt, ut, bt, ct, dyt = inp
         a = jnp.exp(dtt[:, :, None, :] * At)
         h = g_adj + ct[..., None] * dyt[:, :, None, :]  # dL/dx[l]
-        s = h * xp * a  # d/d(delta A) of this step, per state
+        # d/d(delta A) of this step, per state: h a x[l-1], with a x[l-1] = x[l] - delta u B,
+        # so the recomputation stores only the states after each step (which dC needs too)
+        s = h * (xt - (dtt * ut)[:, :, None, :] * bt[..., None])
         hb = jnp.einsum("bgnd,bgn->bgd", h, bt)  # (B, G, Dg)
-        sa = jnp.einsum("bgnd,gnd->bgd", s, At)
+        # sum over N of s A written with the (b, g)-batched form XLA lowers to a dot without
+        # transposing the state (the "bgnd,gnd" form made it transpose s every step)
+        sa = jnp.einsum("bgnd,bgn->bgd", s * At, ones)
         db = jnp.einsum("bgnd,bgd->bgn", h, dtt * ut)
         return (a * h, dA + s * dtt[:, :, None, :]), (jnp.stack([hb, sa]), db)
 
     (g_adj, dA), (hs, db) = jax.lax.scan(
-        reverse, (g_adj, dA), (xprev, dt_t, u_t, b_t, c_t, dy_t), reverse=True
+        reverse, (g_adj, dA), (xs, dt_t, u_t, b_t, c_t, dy_t), reverse=True
     )
-    # dC needs the state after each step: the recomputed states shifted by one, and the
-    # chunk's end state; one batched contraction per chunk instead of one per step
-    xs = jnp.concatenate([xprev[1:], x_end[None]], axis=0)
+    # dC: one batched contraction per chunk over the recomputed states, not one per step
     dc = jnp.einsum("tbgnd,tbgd->tbgn", xs, dy_t)  # (T, B, G, N)
     hb, sa = hs[:, 0], hs[:, 1]  # (T, B, G, Dg)
     du = _from_tm(dt_t * hb) + dy * p["D"][:, None]  # (B, D, T)
