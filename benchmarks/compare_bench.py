@@ -5,6 +5,7 @@ Usage::
     python benchmarks/compare_bench.py                    # everything, batch 1 and 8
     python benchmarks/compare_bench.py --models grconvnet torch_grconvnet --batches 1
     python benchmarks/compare_bench.py --json benchmarks/results/compare_bench.json
+    python benchmarks/compare_bench.py --models grconvnet --transposed-conv reference  # pre-fix
 
 Per model, at 224 px RGB-D (the tiny preset only exists at 64 px): parameters; forward FLOPs
 per image from XLA's cost analysis (one multiply or one add is a FLOP; for HMT the selective
@@ -16,6 +17,10 @@ warm-up calls (the first compiles; its time is reported as "compile"), each ende
 ``block_until_ready`` (torch runs eagerly and synchronously on the CPU). Inputs are random:
 the cost does not depend on the values. The torch model is ours (benchmarks/torch_grconvnet.py,
 the same layers) and is first checked to compute the same function as the JAX one.
+
+``--transposed-conv reference`` runs the JAX baselines' transposed convolutions through
+``lax.conv_transpose`` (``conv_transpose_reference``, the path before the phase decomposition)
+to time what the decomposition gained; the default is the models' own ``conv_transpose``.
 
 The machine (CPU model from /proc/cpuinfo, cores, JAX backend, torch threads) is printed and
 stored with the results; compare figures as ratios within one run.
@@ -37,6 +42,7 @@ import optax
 from flax import nnx
 from tqdm import tqdm
 
+from hmt_jax.models import grconvnet
 from hmt_jax.models.grconvnet import build_baseline
 from hmt_jax.models.hmt import HMT, HMTConfig
 from hmt_jax.models.loss import grasp_loss
@@ -281,8 +287,17 @@ def main(argv=None) -> int:
         action="store_true",
         help="only time GR-ConvNet's layer gradients, JAX vs torch, at the largest --batches",
     )
+    p.add_argument(
+        "--transposed-conv",
+        choices=("phase", "reference"),
+        default="phase",
+        help="GR-ConvNet / GG-CNN2 transposed convs: phase convs (default) or lax.conv_transpose",
+    )
     p.add_argument("--json", type=Path, help="write the results here")
     args = p.parse_args(argv)
+    if args.transposed_conv == "reference":
+        # ConvTranspose calls the module-level name; the twin has the same signature.
+        grconvnet.conv_transpose = grconvnet.conv_transpose_reference
     timing = dict(
         min_time=args.min_time, min_repeats=args.min_repeats, max_repeats=args.max_repeats
     )
@@ -300,6 +315,7 @@ def main(argv=None) -> int:
         "backend": jax.default_backend(),
         "device": str(jax.devices()[0].device_kind),
         "jax": jax.__version__,
+        "transposed_conv": args.transposed_conv,
     }
     print(f"machine: {machine}")
     if args.grconvnet_layers:

@@ -6,6 +6,7 @@ Usage::
     python benchmarks/model_bench.py --quick      # small, fused, fewer repeats (~1 min)
     python benchmarks/model_bench.py --presets paper --impls fused associative   # ~4 min each
     python benchmarks/model_bench.py --json benchmarks/results/model_bench.json
+    python benchmarks/model_bench.py --side-by-side [compare_bench.py options]   # all models
 
 Every figure is the median of ``--repeats`` timed calls after one warm-up call (which also
 compiles; its time is reported separately as "compile"), each ended by block_until_ready.
@@ -14,6 +15,10 @@ Adam (lr 1e-3), grasp_loss, a batch of 8, parameters and optimiser state updated
 (donated), so it is the step a training loop runs. Inputs are random: the cost does not depend
 on the values. Compare figures as ratios within one run; the machine (CPU model from
 /proc/cpuinfo, JAX backend and device) is printed and stored with the results.
+
+``--side-by-side`` runs benchmarks/compare_bench.py's table instead (HMT presets, GR-ConvNet
+and GG-CNN2 in JAX, GR-ConvNet in PyTorch when installed, batch 1 and 8); every argument after
+it goes to that script (``--side-by-side --help`` lists them).
 """
 
 from __future__ import annotations
@@ -142,7 +147,20 @@ def main(argv=None) -> int:
         "--quick", action="store_true", help="small preset, fused scan, fewer repeats"
     )
     parser.add_argument("--json", type=Path, default=None, help="write results here")
+    parser.add_argument(
+        "--side-by-side",
+        nargs=argparse.REMAINDER,
+        default=None,
+        metavar="ARGS",
+        help="run benchmarks/compare_bench.py with ARGS (all that follow) instead",
+    )
     args = parser.parse_args(argv)
+    if args.side_by_side is not None:
+        # compare_bench lives beside this script, not in the package.
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        import compare_bench
+
+        return compare_bench.main(args.side_by_side)
 
     presets = args.presets or ["small"]
     impls = args.impls or (["fused"] if args.quick else ["reference", "fused", "associative"])

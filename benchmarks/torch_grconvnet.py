@@ -1,7 +1,7 @@
 """GR-ConvNet (grconvnet3) in PyTorch, layer for layer as hmt_jax.models.grconvnet.GRConvNet.
 
 Benchmarks only (tests never import torch): the framework a user would otherwise pick, timed
-beside our JAX model in benchmarks/model_bench.py. ``load_from_nnx`` copies the weights of a
+beside our JAX model in benchmarks/compare_bench.py. ``load_from_nnx`` copies the weights of a
 JAX ``GRConvNet`` so the two can be checked to compute the same function before they are
 timed (``python benchmarks/torch_grconvnet.py`` prints that check).
 
