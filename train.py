@@ -15,7 +15,15 @@ import argparse
 import json
 import sys
 
-from hmt_jax.config import DATASET_DEFAULTS, IOU_MODES, MODALITIES, MODELS, SPLITS, Config
+from hmt_jax.config import (
+    DATASET_DEFAULTS,
+    IOU_MODES,
+    LR_SCHEDULES,
+    MODALITIES,
+    MODELS,
+    SPLITS,
+    Config,
+)
 
 
 def parse_args(argv=None) -> tuple[Config, str]:
@@ -49,6 +57,7 @@ def parse_args(argv=None) -> tuple[Config, str]:
     p.add_argument("--epochs", type=int)
     p.add_argument("--batch-size", type=int)
     p.add_argument("--lr", type=float)
+    p.add_argument("--lr-schedule", choices=LR_SCHEDULES, help="constant (paper) or cosine")
     p.add_argument("--seed", type=int)
     p.add_argument("--num-workers", type=int, help="grain worker processes")
     p.add_argument("--max-steps-per-epoch", type=int, help="truncate epochs (quick checks)")

@@ -44,6 +44,7 @@ MODALITY_CHANNELS = {"rgbd": 4, "rgb": 3, "d": 1}
 SPLITS = ("image", "object")
 MODELS = ("hmt", "grconvnet", "ggcnn2")
 IOU_MODES = ("raster", "polygon")
+LR_SCHEDULES = ("constant", "cosine")
 # Config fields passed to HMTConfig unchanged (train.py: --no-cnn, --no-transformer, ...).
 ABLATIONS = ("use_cnn", "use_transformer", "use_mamba", "use_skips")
 
@@ -76,6 +77,8 @@ class Config:
     epochs: int = 6
     batch_size: int = 8
     lr: float = 1e-3
+    # "constant" (the paper's Adam) or "cosine" (5% warm-up, cosine decay to 1% of --lr).
+    lr_schedule: str = "constant"
     seed: int = 0
     max_steps_per_epoch: int | None = None  # truncate epochs (quick checks and tests).
     max_consecutive_nonfinite: int = 20  # this many skipped steps in a row stop the run.
@@ -105,6 +108,8 @@ class Config:
             bad("model", self.model, MODELS)
         if self.iou_mode not in IOU_MODES:
             bad("iou_mode", self.iou_mode, IOU_MODES)
+        if self.lr_schedule not in LR_SCHEDULES:
+            bad("lr_schedule", self.lr_schedule, LR_SCHEDULES)
         ablated = [name for name in ABLATIONS if not getattr(self, name)]
         if ablated and self.model != "hmt":
             flags = " ".join(f"--no-{name[4:]}" for name in ablated)

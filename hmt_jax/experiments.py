@@ -341,7 +341,8 @@ def table_json(plan: Plan, reports: dict[str, dict], command: str = "") -> dict:
     settings = {
         k: getattr(base, k)
         for k in ("dataset", "dataset_config", "split", "folds", "val_fraction", "preset")
-        + ("image_size", "epochs", "max_steps_per_epoch", "batch_size", "lr", "seed")
+        + ("image_size", "epochs", "max_steps_per_epoch", "batch_size", "lr", "lr_schedule")
+        + ("seed",)
     }
     return {
         "table": plan.table,
@@ -403,7 +404,8 @@ def render_markdown(table: dict) -> str:
     out += [
         f"{data}, {s['split']}-wise split, {protocol}; HMT preset {s['preset']}, "
         f"{s['image_size']} px; {s['epochs']} epoch(s){steps} (budget {s['budget']}), batch "
-        f"{s['batch_size']}, lr {s['lr']}, seed {s['seed']}. Accuracy: top-1 grasp accuracy "
+        f"{s['batch_size']}, lr {s['lr']} ({s.get('lr_schedule', 'constant')}), seed "
+        f"{s['seed']}. Accuracy: top-1 grasp accuracy "
         "(%) after the last epoch on the held-out images"
         + (" (mean ± std over folds)." if s["folds"] > 1 else "."),
         "",
@@ -481,6 +483,7 @@ def parse_args(argv=None):
     p.add_argument("--batch-size", type=int)
     p.add_argument("--eval-batch-size", type=int)
     p.add_argument("--lr", type=float)
+    p.add_argument("--lr-schedule", choices=("constant", "cosine"))
     p.add_argument("--seed", type=int)
     p.add_argument("--num-workers", type=int)
     p.add_argument("--workdir", help="default: runs/experiments/DATASET[-CONFIG]")

@@ -67,14 +67,33 @@ def build_model(config: Config, *, rngs: nnx.Rngs) -> nnx.Module:
     return build_baseline(config.model, config.in_channels, rngs=rngs)
 
 
-def build_optimizer(model: nnx.Module, config: Config) -> nnx.Optimizer:
-    return nnx.Optimizer(model, optax.adam(config.lr), wrt=nnx.Param)
+def learning_rate(config: Config, total_steps: int | None = None):
+    """Adam's step size: ``config.lr`` throughout ("constant", the paper's protocol), or
+    "cosine": a linear warm-up over the first 5% of ``total_steps`` to ``config.lr``, then a
+    cosine decay to 1% of it at ``total_steps``. Without ``total_steps`` (restoring a
+    checkpoint, where only the optimiser state's structure matters) a one-step schedule."""
+    if config.lr_schedule == "constant":
+        return config.lr
+    total = max(1, total_steps or 1)
+    return optax.warmup_cosine_decay_schedule(
+        init_value=0.0,
+        peak_value=config.lr,
+        warmup_steps=max(1, total // 20),
+        decay_steps=max(2, total),
+        end_value=0.01 * config.lr,
+    )
 
 
-def init_state(config: Config, seed: int = 0):
+def build_optimizer(
+    model: nnx.Module, config: Config, total_steps: int | None = None
+) -> nnx.Optimizer:
+    return nnx.Optimizer(model, optax.adam(learning_rate(config, total_steps)), wrt=nnx.Param)
+
+
+def init_state(config: Config, seed: int = 0, total_steps: int | None = None):
     """-> (graphdef, state) of a fresh (model, optimiser) pair for ``config``."""
     model = build_model(config, rngs=nnx.Rngs(seed))
-    return nnx.split((model, build_optimizer(model, config)))
+    return nnx.split((model, build_optimizer(model, config, total_steps)))
 
 
 def make_train_step(graphdef):
@@ -220,12 +239,6 @@ def train_fold(config: Config, workdir: str | Path, data) -> dict:
             "devices it is sharded over"
         )
 
-    graphdef, state = init_state(config, config.seed)
-    state = parallel.replicate(state, mesh)
-
-    train_step = jax.jit(make_train_step(graphdef), donate_argnums=0)
-    predict = jax.jit(make_predict_fn(graphdef))
-
     steps_per_epoch = data.train_size // config.batch_size
     if config.max_steps_per_epoch:
         steps_per_epoch = min(steps_per_epoch, config.max_steps_per_epoch)
@@ -235,6 +248,12 @@ def train_fold(config: Config, workdir: str | Path, data) -> dict:
             f"{config.batch_size}"
         )
     total_steps = steps_per_epoch * config.epochs
+
+    graphdef, state = init_state(config, config.seed, total_steps)
+    state = parallel.replicate(state, mesh)
+
+    train_step = jax.jit(make_train_step(graphdef), donate_argnums=0)
+    predict = jax.jit(make_predict_fn(graphdef))
 
     latest, best = _checkpoint_managers(workdir, config)
     metadata = {

@@ -311,3 +311,16 @@ def test_real_jacquard_samples_train_evaluate_export_predict(jacquard_samples, t
     assert len(g) <= 1 and g.maps["q"].shape == (64, 64)
     if len(g):
         assert np.all((g.center >= 0) & (g.center < 1024))
+
+
+def test_learning_rate_schedules():
+    from hmt_jax.train_lib import learning_rate
+
+    assert learning_rate(Config(lr=3e-4, lr_schedule="constant"), 100) == 3e-4
+    sched = learning_rate(Config(lr=1e-3, lr_schedule="cosine"), 100)
+    assert float(sched(0)) == 0.0  # warm-up starts from zero ...
+    np.testing.assert_allclose(float(sched(5)), 1e-3, rtol=1e-6)  # ... peaks at 5% ...
+    assert float(sched(50)) < float(sched(20)) < 1e-3  # ... then decays ...
+    np.testing.assert_allclose(float(sched(100)), 1e-5, rtol=1e-4)  # ... to 1% at the end
+    with pytest.raises(ValueError, match="--lr-schedule 'linear'"):
+        Config(lr_schedule="linear")
