@@ -30,10 +30,17 @@ DATASET_DEFAULTS: dict[str, dict[str, Any]] = {
     "jacquard": dict(lr=1e-3, batch_size=8, epochs=200, folds=1, val_fraction=0.1, split="image"),
     "ocid_grasp": dict(lr=1e-3, batch_size=8, epochs=80, folds=5, split="image"),
     # Ours: sized so that `python train.py` (small preset) on a 2-core CPU finishes within 15
-    # minutes: 4 rounds of 50 steps of 8 images (1600 of the 1800 training scenes), each round
-    # ended by a validation pass (docs/results.md). Pass --max-steps-per-epoch 0 for full epochs.
+    # minutes: 6 rounds of 50 steps of 8 images (2400 images, 1.3 passes over the 1800
+    # training scenes), each round ended by a validation pass, with a cosine decay because
+    # the constant rate plateaued (docs/results.md). --max-steps-per-epoch 0: full epochs.
     "synthetic_grasp": dict(
-        lr=1e-3, batch_size=8, epochs=4, max_steps_per_epoch=50, folds=1, val_fraction=0.1
+        lr=1e-3,
+        lr_schedule="cosine",
+        batch_size=8,
+        epochs=6,
+        max_steps_per_epoch=50,
+        folds=1,
+        val_fraction=0.1,
     ),
 }
 
