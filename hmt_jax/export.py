@@ -78,6 +78,29 @@ def inference_fn(model, num_grasps: int = 1, scan_impl: str | None = None):
     return infer
 
 
+def model_meta(config, num_grasps: int, batch: str) -> dict:
+    """What a loader needs besides the program, shared by the .hmt and .onnx exports: input
+    size, channels and their normalisation, top-k, model, and the outputs' layouts with
+    ``batch`` naming the leading axis."""
+    return {
+        "format_version": FORMAT_VERSION,
+        "image_size": config.image_size,
+        "in_channels": config.in_channels,
+        "modality": config.modality,
+        "num_grasps": num_grasps,
+        "model": config.model,
+        "preset": config.preset,
+        "normalisation": normalisation_info(config.modality),
+        "outputs": {
+            "q": f"({batch},S,S)",
+            "angle": f"({batch},S,S) rad",
+            "width": f"({batch},S,S) px",
+            "grasps": f"({batch},k,5) row,col,angle,length,width",
+            "corners": f"({batch},k,4,2)",
+        },
+    }
+
+
 def export_model(
     model, config, out: str | Path, num_grasps: int = 1, platforms=("cpu", "cuda")
 ) -> Path:
@@ -89,24 +112,7 @@ def export_model(
         (b, config.image_size, config.image_size, config.in_channels), jnp.float32
     )
     exported = jax.export.export(fn, platforms=platforms)(spec)
-    meta = {
-        "format_version": FORMAT_VERSION,
-        "image_size": config.image_size,
-        "in_channels": config.in_channels,
-        "modality": config.modality,
-        "num_grasps": num_grasps,
-        "model": config.model,
-        "preset": config.preset,
-        "platforms": list(platforms),
-        "normalisation": normalisation_info(config.modality),
-        "outputs": {
-            "q": "(B,S,S)",
-            "angle": "(B,S,S) rad",
-            "width": "(B,S,S) px",
-            "grasps": "(B,k,5) row,col,angle,length,width",
-            "corners": "(B,k,4,2)",
-        },
-    }
+    meta = {**model_meta(config, num_grasps, "B"), "platforms": list(platforms)}
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:

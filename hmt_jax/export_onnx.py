@@ -148,28 +148,10 @@ def export_onnx(
     scan_impl: str = DEFAULT_SCAN_IMPL,
 ) -> Path:
     """Writes ``inference_fn(model)`` as the ONNX file ``out`` (see the module docstring)."""
-    from hmt_jax.export import FORMAT_VERSION, normalisation_info
+    from hmt_jax.export import model_meta
 
     proto = convert(model, config, num_grasps, batch, scan_impl)
-    meta = {
-        "format_version": FORMAT_VERSION,
-        "image_size": config.image_size,
-        "in_channels": config.in_channels,
-        "modality": config.modality,
-        "num_grasps": num_grasps,
-        "batch": batch,
-        "model": config.model,
-        "preset": config.preset,
-        "scan_impl": scan_impl,
-        "normalisation": normalisation_info(config.modality),
-        "outputs": {
-            "q": "(batch,S,S)",
-            "angle": "(batch,S,S) rad",
-            "width": "(batch,S,S) px",
-            "grasps": "(batch,k,5) row,col,angle,length,width",
-            "corners": "(batch,k,4,2)",
-        },
-    }
+    meta = {**model_meta(config, num_grasps, "batch"), "batch": batch, "scan_impl": scan_impl}
     entry = proto.metadata_props.add()
     entry.key, entry.value = META_KEY, json.dumps(meta)
     out = Path(out)
