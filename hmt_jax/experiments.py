@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from hmt_jax.config import DATASET_DEFAULTS, MODALITIES, SPLITS, Config
+from hmt_jax.config import DATASET_DEFAULTS, LR_SCHEDULES, MODALITIES, SPLITS, Config
 
 # Display order and names of the paper (D, RGB, RGB-D).
 MODALITY_ORDER = ("d", "rgb", "rgbd")
@@ -341,8 +341,7 @@ def table_json(plan: Plan, reports: dict[str, dict], command: str = "") -> dict:
     settings = {
         k: getattr(base, k)
         for k in ("dataset", "dataset_config", "split", "folds", "val_fraction", "preset")
-        + ("image_size", "epochs", "max_steps_per_epoch", "batch_size", "lr", "lr_schedule")
-        + ("seed",)
+        + ("image_size", "epochs", "max_steps_per_epoch", "batch_size", "lr", "lr_schedule", "seed")
     }
     return {
         "table": plan.table,
@@ -483,7 +482,7 @@ def parse_args(argv=None):
     p.add_argument("--batch-size", type=int)
     p.add_argument("--eval-batch-size", type=int)
     p.add_argument("--lr", type=float)
-    p.add_argument("--lr-schedule", choices=("constant", "cosine"))
+    p.add_argument("--lr-schedule", choices=LR_SCHEDULES)
     p.add_argument("--seed", type=int)
     p.add_argument("--num-workers", type=int)
     p.add_argument("--workdir", help="default: runs/experiments/DATASET[-CONFIG]")
