@@ -101,12 +101,29 @@ def model_meta(config, num_grasps: int, batch: str) -> dict:
     }
 
 
+def exportable_scan_impl(model) -> str | None:
+    """The scan impl an export must trace instead of the model's, or None to keep it.
+
+    ``native`` is a C++ custom call that ``jax.export`` cannot serialise (and that exists
+    only where it was compiled), so "auto" and "native" become what "auto" picks among the
+    serialisable impls here (``fused`` on CPU): the same recurrence, the same outputs.
+    """
+    from flax import nnx
+
+    from hmt_jax.ops import EXPORTABLE, auto_impl
+
+    impls = {m.scan_impl for _, m in nnx.iter_modules(model) if hasattr(m, "scan_impl")}
+    if impls & {"auto", *EXPORTABLE}:
+        return auto_impl(exportable=True)
+    return None
+
+
 def export_model(
     model, config, out: str | Path, num_grasps: int = 1, platforms=("cpu", "cuda")
 ) -> Path:
     """Serializes ``inference_fn(model)`` for ``platforms`` into the ``.hmt`` file ``out``."""
     model.eval()
-    fn = jax.jit(inference_fn(model, num_grasps))
+    fn = jax.jit(inference_fn(model, num_grasps, scan_impl=exportable_scan_impl(model)))
     (b,) = jax.export.symbolic_shape("b")
     spec = jax.ShapeDtypeStruct(
         (b, config.image_size, config.image_size, config.in_channels), jnp.float32

@@ -1,12 +1,18 @@
 """Selective scan: every implementation against the mamba fixtures and against ``reference``.
 
 The Pallas kernel is tested separately (tests/test_selective_scan_pallas.py) because its
-interpreter is slow; here the XLA implementations get the full sweep.
+interpreter is slow; here the XLA implementations and the C++ ``native`` kernel get the full
+sweep (``native`` is left out, with the reason, only where no C++ compiler is installed:
+test_native_kernel_builds fails if one is and the build does not work).
 """
 
 from __future__ import annotations
 
 import functools
+import os
+import shutil
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -17,10 +23,17 @@ from conftest import fixture_paths
 from hmt_jax.ops import IMPLS, auto_impl, selective_scan
 from hmt_jax.ops.scan_associative import make_chunked
 from hmt_jax.ops.scan_fused import make_fused
+from hmt_jax.ops.scan_native import (
+    KernelBuildError,
+    build_kernel,
+    native_available,
+    selective_scan_native,
+)
 from hmt_jax.tools.checks_ops import run_impl
 from hmt_jax.tools.parity import load_fixture, scale_error
 
-XLA_IMPLS = ["reference", "associative", "chunked", "fused"]
+HAVE_CXX = shutil.which(os.environ.get("CXX", "c++")) is not None
+SWEPT = ["reference", "associative", "chunked", "fused"] + (["native"] if HAVE_CXX else [])
 NAMES = ("u", "delta", "A", "B", "C", "D", "z", "delta_bias")
 # float32: every impl sums the same terms in another order; observed <= 5e-7 of scale, and
 # the project's float32 parity bound is 1e-5.
@@ -72,6 +85,8 @@ SWEEP = [
     pytest.param((2, 8, 4, 13, 4, True, True, True, True), 4, id="L13prime-G4-all-b2"),
     pytest.param((1, 6, 5, 20, 1, True, False, False, True), 8, id="L20-chunk8-G1-D"),
     pytest.param((3, 4, 2, 7, 2, False, True, True, False), 3, id="L7-chunk3-G2-z-bias-b3"),
+    # N = 16 and 20 channels a group: native's register path, a full and a partial block
+    pytest.param((2, 40, 16, 70, 2, True, True, True, True), 32, id="L70-N16-Dg20-all"),
 ]
 
 
@@ -80,6 +95,8 @@ def _impl_fn(name, chunk):
         return make_chunked(chunk)
     if name == "fused":
         return make_fused(chunk)
+    if name == "native":
+        return functools.partial(selective_scan_native, chunk=chunk)
     return IMPLS[name]
 
 
@@ -100,7 +117,7 @@ def test_sweep_against_reference(case, chunk, dtype):
     want, want_g = value_and_grads(IMPLS["reference"], a, softplus, cot)
     tol = TOL_F32 if dtype == jnp.float32 else TOL_BF16
     assert want.dtype == dtype and want.shape == (b, d, l)
-    for name in XLA_IMPLS[1:]:
+    for name in SWEPT[1:]:
         got, got_g = value_and_grads(_impl_fn(name, chunk), a, softplus, cot)
         assert got.dtype == dtype, name
         err = scale_error(np.asarray(got, np.float32), np.asarray(want, np.float32))
@@ -113,7 +130,7 @@ def test_sweep_against_reference(case, chunk, dtype):
 
 
 @pytest.mark.parametrize("path", fixture_paths("selective_scan"), ids=lambda p: p.stem)
-@pytest.mark.parametrize("impl", XLA_IMPLS)
+@pytest.mark.parametrize("impl", SWEPT)
 def test_fixture(path, impl):
     fx = load_fixture(path)
     arrays = {k: jnp.asarray(fx[f"input/{k}"]) for k in NAMES if f"input/{k}" in fx}
@@ -129,7 +146,7 @@ def test_bf16_is_close_to_float32_truth():
     a = make_inputs(3, 2, 8, 4, 16, 4, with_d=True, with_z=True, with_bias=True)
     a16 = {k: None if v is None else v.astype(jnp.bfloat16) for k, v in a.items()}
     a32 = {k: None if v is None else v.astype(jnp.float32) for k, v in a16.items()}
-    for impl in XLA_IMPLS[1:]:
+    for impl in SWEPT[1:]:
         f = jax.jit(lambda *x, impl=impl: selective_scan(*x, True, impl=impl))
         y16 = f(*(a16[k] for k in NAMES))
         y32 = f(*(a32[k] for k in NAMES))
@@ -145,7 +162,7 @@ def test_long_sequence_default_chunks():
     a = make_inputs(5, 1, 8, 4, 300, 2, with_d=True, with_z=False, with_bias=True)
     cot = jnp.asarray(np.random.default_rng(2).standard_normal((1, 8, 300)), jnp.float32)
     want, want_g = value_and_grads(IMPLS["reference"], a, True, cot)
-    for name in ("chunked", "fused"):
+    for name in ["chunked", "fused"] + SWEPT[4:]:
         got, got_g = value_and_grads(IMPLS[name], a, True, cot)
         assert scale_error(got, want) <= TOL_F32, name
         for k in want_g:
@@ -181,7 +198,7 @@ def test_jit_vmap_grad():
     for scale in (1, 2):
         args = [scale * a[k] for k in NAMES]
         want.append(jax.value_and_grad(functools.partial(loss, IMPLS["reference"]), (0, 2))(*args))
-    for impl in XLA_IMPLS[1:]:
+    for impl in SWEPT[1:]:
         f = jax.jit(jax.vmap(jax.value_and_grad(functools.partial(loss, IMPLS[impl]), (0, 2))))
         vals, (du, dA) = f(*(stack[k] for k in NAMES))
         for i, (v, (wu, wA)) in enumerate(want):
@@ -204,9 +221,9 @@ def _max_intermediate(jaxpr) -> int:
     return best
 
 
-@pytest.mark.parametrize("impl", ["fused", "chunked"])
+@pytest.mark.parametrize("impl", ["fused", "chunked"] + SWEPT[4:])
 def test_never_materialises_full_state_sequence(impl):
-    """Forward and backward of fused/chunked hold no (B, D, L, N)-sized array, the
+    """Forward and backward of fused/chunked/native hold no (B, D, L, N)-sized array, the
     associative and reference implementations do (so the probe sees such arrays)."""
     b, d, n, l = 1, 16, 4, 256
     a = make_inputs(0, b, d, n, l, 2, with_d=True, with_z=True, with_bias=True)
@@ -235,8 +252,57 @@ def test_dispatch_errors_and_auto():
     with pytest.raises(ValueError, match="G dividing D=4"):
         bad = jnp.zeros((1, 3, 2, 5))  # 3 groups do not divide D = 4
         selective_scan(*args[:3], bad, bad)
-    assert auto_impl("cpu") == "fused"
+    assert auto_impl("cpu") == ("native" if native_available() else "fused")
+    assert auto_impl("cpu", exportable=True) == "fused"
+    assert auto_impl("gpu") == "associative"
     assert auto_impl() in IMPLS
     y_auto = selective_scan(*args)
     y_ref = selective_scan(*args, impl="reference")
     assert scale_error(y_auto, y_ref) <= TOL_F32
+
+
+@pytest.mark.skipif(not HAVE_CXX, reason="no C++ compiler ($CXX / c++): 'native' cannot be built")
+def test_native_kernel_builds():
+    """Where a compiler exists the kernel must build, load and be what auto picks on CPU."""
+    try:
+        build_kernel()
+    except KernelBuildError as e:
+        pytest.fail(str(e))
+    assert native_available()
+
+
+def test_native_build_error_names_the_compiler(tmp_path):
+    with pytest.raises(KernelBuildError, match="no-such-compiler-xyz.*impl='fused'"):
+        build_kernel(cxx="no-such-compiler-xyz", cache_dir=tmp_path)
+
+
+@pytest.mark.skipif(not HAVE_CXX, reason="no C++ compiler ($CXX / c++): 'native' cannot be built")
+def test_native_portable_path(tmp_path):
+    """The kernel without AVX-512 (its portable vector code: other exp, loads and stores)
+    against the reference, in a subprocess (the FFI targets are registered once a process)."""
+    code = """
+import jax, jax.numpy as jnp, numpy as np
+from hmt_jax.ops.scan_native import selective_scan_native, build_kernel, FLAGS
+from hmt_jax.ops.scan_common import selective_scan_reference
+from hmt_jax.tools.parity import scale_error
+assert '-mno-avx512f' in FLAGS
+r = np.random.default_rng(0)
+b, d, n, l = 2, 24, 16, 77
+args = [r.standard_normal((b, d, l)), r.standard_normal((b, d, l)) * 0.5,
+        -np.exp(r.uniform(-1, 1.5, (d, n))), r.standard_normal((b, 2, n, l)),
+        r.standard_normal((b, 2, n, l)), r.standard_normal(d), r.standard_normal((b, d, l)),
+        r.uniform(-2, 0, d)]
+args = [jnp.asarray(a, jnp.float32) for a in args]
+cot = jnp.asarray(r.standard_normal((b, d, l)), jnp.float32)
+def vg(fn):
+    f = lambda *a: jnp.sum(fn(*a, True) * cot)
+    return jax.jit(jax.value_and_grad(f, argnums=tuple(range(8))))(*args)
+(v0, g0), (v1, g1) = vg(selective_scan_reference), vg(selective_scan_native)
+errs = [scale_error(v1, v0)] + [scale_error(a, b) for a, b in zip(g1, g0)]
+print(max(errs))
+assert max(errs) <= 1e-5, errs
+"""
+    env = {**os.environ, "HMT_JAX_KERNEL_FLAGS": "-mno-avx512f",
+           "HMT_JAX_KERNEL_CACHE": str(tmp_path), "JAX_PLATFORMS": "cpu"}  # fmt: skip
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]

@@ -2,6 +2,7 @@
 
 from hmt_jax.ops.selective_scan import (
     AUTO,
+    EXPORTABLE,
     IMPLS,
     PallasConfig,
     auto_impl,
@@ -13,6 +14,7 @@ from hmt_jax.ops.selective_scan import (
 
 __all__ = [
     "AUTO",
+    "EXPORTABLE",
     "IMPLS",
     "PallasConfig",
     "auto_impl",

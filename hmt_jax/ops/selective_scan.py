@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from hmt_jax.ops.scan_associative import selective_scan_associative, selective_scan_chunked
 from hmt_jax.ops.scan_common import check_shapes, selective_scan_reference
 from hmt_jax.ops.scan_fused import selective_scan_fused
+from hmt_jax.ops.scan_native import native_available, selective_scan_native
 from hmt_jax.ops.scan_pallas import PallasConfig, selective_scan_pallas
 
 __all__ = [
@@ -45,20 +46,32 @@ IMPLS = {
     "associative": selective_scan_associative,
     "chunked": selective_scan_chunked,
     "fused": selective_scan_fused,
+    "native": selective_scan_native,
     "pallas": selective_scan_pallas,
 }
 
 # What "auto" runs, per jax.default_backend(). Measured with benchmarks/scan_bench.py (see
-# docs/scan.md and docs/benchmarks.md): on CPU ``fused`` is the fastest forward and
-# forward+backward at every SS2D stage shape. No GPU was available to measure, so the GPU
-# and TPU entries are the XLA-native ``associative`` (it runs everywhere) until
+# docs/scan.md and docs/benchmarks.md): on CPU ``native`` (the fused scan as a C++ kernel)
+# is the fastest forward and forward+backward at every SS2D stage shape, then ``fused``,
+# which is what runs where the kernel cannot be built (no C++ compiler) and what goes into
+# a ``jax.export`` artifact (``EXPORTABLE``). No GPU was available to measure, so the GPU and
+# TPU entries are the XLA-native ``associative`` (it runs everywhere) until
 # benchmarks/gpu_check.sh has measured ``pallas`` on a GPU.
-AUTO = {"cpu": "fused", "gpu": "associative", "tpu": "associative"}
+AUTO = {"cpu": "native", "gpu": "associative", "tpu": "associative"}
+# Stand-ins for impls that are not plain XLA (a custom call jax.export cannot serialise).
+EXPORTABLE = {"native": "fused"}
 
 
-def auto_impl(backend: str | None = None) -> str:
-    """The implementation name ``impl="auto"`` resolves to on ``backend`` (default: current)."""
-    return AUTO.get(backend or jax.default_backend(), "fused")
+def auto_impl(backend: str | None = None, *, exportable: bool = False) -> str:
+    """The implementation name ``impl="auto"`` resolves to on ``backend`` (default: current).
+
+    ``native`` only where its kernel builds here (else ``fused``); with ``exportable`` the
+    choice is one that ``jax.export`` can serialise.
+    """
+    impl = AUTO.get(backend or jax.default_backend(), "fused")
+    if impl == "native" and (exportable or not native_available()):
+        impl = EXPORTABLE["native"]
+    return impl
 
 
 def selective_scan(

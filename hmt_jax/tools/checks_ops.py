@@ -8,6 +8,8 @@ are compared with the reference's, as ``"<impl>/out"`` and ``"<impl>/grad/<input
 
 from __future__ import annotations
 
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -52,6 +54,7 @@ def run_impl(impl: str, arrays: dict, softplus: bool, cotangent):
 
 def check_selective_scan(fx: Fixture) -> list[Comparison]:
     from hmt_jax.ops import IMPLS
+    from hmt_jax.ops.scan_native import native_available
 
     arrays, softplus = _scan_inputs(fx)
     want_out = fx["output/out"]
@@ -59,6 +62,13 @@ def check_selective_scan(fx: Fixture) -> list[Comparison]:
     want_grads = {k: fx[f"grad/{k}"] for k in arrays}
     comps: list[Comparison] = []
     for impl in IMPLS:
+        if impl == "native" and not native_available():
+            print(
+                "selective_scan: 'native' not checked: its C++ kernel does not build here "
+                "(hmt_jax.ops.scan_native.build_kernel() says why)",
+                file=sys.stderr,
+            )
+            continue
         out, grads = run_impl(impl, arrays, softplus, cot)
         comps.append(close(f"{impl}/out", out, want_out, TOL))
         comps.extend(close(f"{impl}/grad/{k}", grads[k], want_grads[k], TOL) for k in arrays)

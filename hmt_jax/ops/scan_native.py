@@ -1,0 +1,233 @@
+"""``native``: the ``fused`` algorithm as a C++ CPU kernel called through XLA's FFI.
+
+Same recurrence, same chunk-checkpointed backward as ``scan_fused`` (a sequential scan that
+discretises inside the step, never materialising ``(B, D, L, N)``; the backward recomputes
+each chunk's states from the state saved at its start), written as a C++ loop
+(``csrc/selective_scan_cpu.cc``) because on XLA:CPU a ``lax.scan`` step costs ~10 us of
+loop overhead, as much as the step's arithmetic at SS2D sizes. The kernel keeps 16
+channels per vector and the state in registers, computes ``exp`` with its own vector
+polynomial (relative error 8e-8), and spreads the (batch, group, channel-block) problems
+over XLA's intra-op thread pool. docs/scan.md has the design and benchmarks.
+
+The kernel is compiled on first use with the system C++ compiler (``$CXX``, default
+``c++``; ``-O3 -march=native``) into ``$HMT_JAX_KERNEL_CACHE`` (default
+``~/.cache/hmt_jax/kernels``), keyed by the source, compiler, flags, jax version and CPU, so
+it is built once per machine. ``native_available()`` says whether that works here; ``auto``
+uses ``native`` on CPU only then, and ``fused`` otherwise. CPU only; not serialisable by
+``jax.export`` (``hmt_jax.export`` replaces it with ``fused``).
+
+Like mamba's CUDA kernel, the kernel applies ``delta_bias``, softplus, the skip term ``D u``
+and the gate ``silu(z)`` itself, forward and backward: as separate XLA passes over the
+``(B, D, L)`` arrays they cost as much as the scan (memory-bound on the machines measured).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hmt_jax.ops.scan_common import check_shapes, core_reference, selective_scan_reference
+
+__all__ = [
+    "selective_scan_native",
+    "selective_scan_reference",
+    "native_core",
+    "core_reference",
+    "native_available",
+    "build_kernel",
+    "KernelBuildError",
+    "CHUNK",
+]
+
+SOURCE = Path(__file__).with_name("csrc") / "selective_scan_cpu.cc"
+LANES = 16  # channels per vector in the kernel (its W)
+# Positions per checkpoint. The backward keeps 4 (chunk, N) tiles of vectors per problem:
+# 64 x 16 x 64 B x 4 = 256 KiB at N=16, which stays in L2; checkpoints are L/64 states.
+CHUNK = 64
+# $HMT_JAX_KERNEL_FLAGS adds flags (the tests build the portable path with -mno-avx512f).
+FLAGS = ("-O3", "-std=c++17", "-march=native", "-shared", "-fPIC") + tuple(
+    os.environ.get("HMT_JAX_KERNEL_FLAGS", "").split()
+)
+TARGETS = {
+    "hmt_selective_scan_fwd": "HmtSelectiveScanForward",
+    "hmt_selective_scan_bwd": "HmtSelectiveScanBackward",
+}
+
+
+class KernelBuildError(RuntimeError):
+    """The C++ kernel could not be compiled or loaded (the message says why and how)."""
+
+
+def _cpu_id() -> str:
+    """What -march=native depends on: the CPU model and its feature flags."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.processor() or platform.machine()
+    lines = [ln for ln in text.splitlines() if ln.startswith(("model name", "flags", "Features"))]
+    return "\n".join(sorted(set(lines)))
+
+
+def _cache_dir() -> Path:
+    env = os.environ.get("HMT_JAX_KERNEL_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "hmt_jax" / "kernels"
+
+
+def build_kernel(cxx: str | None = None, cache_dir: Path | None = None) -> Path:
+    """Compiles the kernel (or finds it in the cache) and returns the shared library's path.
+
+    Raises KernelBuildError naming the compiler and its output when it fails.
+    """
+    cxx = cxx or os.environ.get("CXX", "c++")
+    exe = shutil.which(cxx)
+    if exe is None:
+        raise KernelBuildError(
+            f"the 'native' selective scan needs a C++17 compiler: {cxx!r} is not on PATH "
+            "(set $CXX, or use impl='fused', which needs none)"
+        )
+    include = jax.ffi.include_dir()
+    try:
+        version = subprocess.run([exe, "--version"], capture_output=True, text=True).stdout
+    except OSError as e:
+        raise KernelBuildError(f"cannot run the C++ compiler {exe}: {e}") from None
+    key = hashlib.sha256(
+        "\0".join(
+            [SOURCE.read_text(), version, " ".join(FLAGS), jax.__version__, _cpu_id()]
+        ).encode()
+    ).hexdigest()[:16]
+    cache = cache_dir or _cache_dir()
+    lib = cache / f"selective_scan_cpu_{key}.so"
+    if lib.exists():
+        return lib
+    cache.mkdir(parents=True, exist_ok=True)
+    # compile to a private name and rename: parallel test workers may build at once
+    fd, tmp = tempfile.mkstemp(prefix=lib.stem, suffix=".so.tmp", dir=cache)
+    os.close(fd)
+    cmd = [exe, *FLAGS, f"-I{include}", str(SOURCE), "-o", tmp]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode:
+        os.unlink(tmp)
+        raise KernelBuildError(
+            f"compiling {SOURCE} failed ({' '.join(cmd)}):\n{proc.stderr[-4000:]}\n"
+            "use impl='fused' (same algorithm in XLA) where no working compiler is installed"
+        )
+    os.replace(tmp, lib)
+    return lib
+
+
+@functools.cache
+def _register() -> None:
+    """Builds, loads and registers the FFI targets once per process (raises on failure)."""
+    path = build_kernel()
+    try:
+        lib = ctypes.cdll.LoadLibrary(str(path))
+    except OSError as e:
+        raise KernelBuildError(f"cannot load {path}: {e} (delete it to rebuild)") from None
+    for name, symbol in TARGETS.items():
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
+
+
+@functools.cache
+def native_available() -> bool:
+    """Whether the kernel builds and loads here (False where it can't; never raises)."""
+    try:
+        _register()
+    except KernelBuildError:
+        return False
+    return True
+
+
+def _ckpt_shape(b, g, dg, n, length, chunk):
+    nblk = -(-dg // LANES)
+    return (b, g, nblk, -(-length // chunk), n, LANES)
+
+
+def _attrs(st):
+    chunk, softplus, has_z = st
+    return {"chunk": np.int64(chunk), "softplus": softplus, "has_z": has_z}
+
+
+def _forward(u, delta, A, B, C, D, z, bias, st):
+    _register()
+    b, d, length = u.shape
+    g, n = B.shape[1], A.shape[1]
+    out = (
+        jax.ShapeDtypeStruct((b, d, length), jnp.float32),
+        jax.ShapeDtypeStruct(_ckpt_shape(b, g, d // g, n, length, st[0]), jnp.float32),
+    )
+    call = jax.ffi.ffi_call("hmt_selective_scan_fwd", out, vmap_method="sequential")
+    return call(u, delta, A, B, C, D, bias, z, **_attrs(st))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(8,))
+def _scan(u, delta, A, B, C, D, z, bias, st):
+    return _forward(u, delta, A, B, C, D, z, bias, st)[0]
+
+
+def _scan_fwd(u, delta, A, B, C, D, z, bias, st):
+    out, ckpt = _forward(u, delta, A, B, C, D, z, bias, st)
+    return out, (u, delta, A, B, C, D, z, bias, ckpt)
+
+
+def _scan_bwd(st, res, dout):
+    u, delta, A, B, C, D, z, bias, ckpt = res
+    b, d, _ = u.shape
+    f32 = lambda shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
+    # dA, dD, dbias come per batch element (no cross-thread sums in the kernel)
+    out = (f32(u.shape), f32(u.shape), f32((b,) + A.shape), f32(B.shape), f32(C.shape),
+           f32((b, d)), f32((b, d)), f32(z.shape))  # fmt: skip
+    call = jax.ffi.ffi_call("hmt_selective_scan_bwd", out, vmap_method="sequential")
+    du, ddelta, dA, dB, dC, dD, dbias, dz = call(
+        u, delta, A, B, C, D, bias, z, dout.astype(jnp.float32), ckpt, **_attrs(st)
+    )
+    return du, ddelta, dA.sum(0), dB, dC, dD.sum(0), dz, dbias.sum(0)
+
+
+_scan.defvjp(_scan_fwd, _scan_bwd)
+
+
+def selective_scan_native(
+    u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False, *, chunk=CHUNK
+):
+    """The fused selective scan as a C++ CPU kernel (XLA FFI); bias, softplus, skip and gate
+    are computed inside it, forward and backward, like mamba's CUDA kernel.
+
+    u, delta, z: (B, D, L); A: (D, N); B, C: (B, N, L) or (B, G, N, L); D, delta_bias: (D,).
+    Returns (B, D, L) in u's dtype; float32 state; never materialises (B, D, L, N).
+    Differentiable in every array argument (custom_vjp over the C++ backward). CPU only.
+    """
+    check_shapes(u, delta, A, B, C, D, z, delta_bias)
+    if jax.default_backend() != "cpu":
+        raise ValueError(
+            "the 'native' selective scan is a CPU kernel; this backend is "
+            f"{jax.default_backend()!r} (use impl='auto')"
+        )
+    f32 = lambda a: a.astype(jnp.float32)  # noqa: E731
+    d = u.shape[1]
+    Bg, Cg = (f32(M[:, None] if M.ndim == 3 else M) for M in (B, C))  # (B, G, N, L)
+    # absent options become neutral values (their cotangents are dropped by autodiff)
+    Df = jnp.zeros((d,), jnp.float32) if D is None else f32(D)
+    bias = jnp.zeros((d,), jnp.float32) if delta_bias is None else f32(delta_bias)
+    zz = jnp.zeros((1,), jnp.float32) if z is None else f32(z)
+    st = (int(max(1, chunk)), bool(delta_softplus), z is not None)
+    out = _scan(f32(u), f32(delta), f32(A), Bg, Cg, Df, zz, bias, st)
+    return out.astype(u.dtype)
+
+
+def native_core(u, delta, A, B, C):
+    """The scan core alone: u, delta (B, D, L) f32; A (D, N); B, C (B, G, N, L) -> y (B, D, L).
+
+    ``core_reference``'s twin (no bias, softplus, skip or gate).
+    """
+    return selective_scan_native(u, delta, A, B, C)
