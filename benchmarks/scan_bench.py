@@ -220,7 +220,10 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--stages", type=int, nargs="+", default=[1, 2, 3, 4], choices=[1, 2, 3, 4])
     p.add_argument("--batches", type=int, nargs="+", default=[1, 8])
-    p.add_argument("--impls", nargs="+", default=list(IMPLS), choices=list(IMPLS))
+    p.add_argument(
+        "--impls", nargs="+", choices=list(IMPLS),
+        help="default: all (native only on CPU, where its kernel builds)",
+    )  # fmt: skip
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--quick", action="store_true", help="stage 1, batch 1, 3 repeats")
     p.add_argument("--torch-length", type=int, default=196, help="L of the torch loop")
@@ -242,6 +245,10 @@ def main(argv=None) -> int:
     if args.markdown:
         print_markdown(json.loads(args.markdown.read_text()))
         return 0
+    if args.impls is None:
+        from hmt_jax.ops.scan_native import native_available
+
+        args.impls = [i for i in IMPLS if i != "native" or native_available()]
     if args.quick:
         args.stages, args.batches, args.repeats = [1], [1], 3
 

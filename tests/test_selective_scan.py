@@ -32,7 +32,8 @@ from hmt_jax.ops.scan_native import (
 from hmt_jax.tools.checks_ops import run_impl
 from hmt_jax.tools.parity import load_fixture, scale_error
 
-HAVE_CXX = shutil.which(os.environ.get("CXX", "c++")) is not None
+# native is a CPU kernel: on a GPU backend (benchmarks/gpu_check.sh) it is not swept
+HAVE_CXX = jax.default_backend() == "cpu" and shutil.which(os.environ.get("CXX", "c++")) is not None
 SWEPT = ["reference", "associative", "chunked", "fused"] + (["native"] if HAVE_CXX else [])
 NAMES = ("u", "delta", "A", "B", "C", "D", "z", "delta_bias")
 # float32: every impl sums the same terms in another order; observed <= 5e-7 of scale, and

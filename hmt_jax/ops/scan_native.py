@@ -140,7 +140,10 @@ def _register() -> None:
 
 @functools.cache
 def native_available() -> bool:
-    """Whether the kernel builds and loads here (False where it can't; never raises)."""
+    """Whether ``native`` can run here: the default backend is CPU and the kernel builds and
+    loads (False otherwise; never raises)."""
+    if jax.default_backend() != "cpu":
+        return False
     try:
         _register()
     except KernelBuildError:
