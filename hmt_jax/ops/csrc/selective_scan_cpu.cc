@@ -647,21 +647,27 @@ ffi::Error ScanBackward(ffi::ThreadPool pool, F32 u, F32 delta, F32 A, F32 Bm, F
   return ffi::Error::Success();
 }
 
+// The pool and the eight inputs both handlers start with: u, delta (before bias and
+// softplus), A, B, C, D, delta_bias, z.
+auto BindScanInputs() {
+  return ffi::Ffi::Bind()
+      .Ctx<ffi::ThreadPool>()
+      .Arg<F32>()   // u
+      .Arg<F32>()   // delta
+      .Arg<F32>()   // A
+      .Arg<F32>()   // B
+      .Arg<F32>()   // C
+      .Arg<F32>()   // D
+      .Arg<F32>()   // delta_bias
+      .Arg<F32>();  // z
+}
+
 }  // namespace
 
 // u, delta, A, B, C, D, delta_bias, z -> out, checkpoints. Absent D / delta_bias are zeros;
 // without a gate (has_z false) z is a 1-element placeholder.
 XLA_FFI_DEFINE_HANDLER_SYMBOL(HmtSelectiveScanForward, ScanForward,
-                              ffi::Ffi::Bind()
-                                  .Ctx<ffi::ThreadPool>()
-                                  .Arg<F32>()  // u
-                                  .Arg<F32>()  // delta (before bias and softplus)
-                                  .Arg<F32>()  // A
-                                  .Arg<F32>()  // B
-                                  .Arg<F32>()  // C
-                                  .Arg<F32>()  // D
-                                  .Arg<F32>()  // delta_bias
-                                  .Arg<F32>()  // z
+                              BindScanInputs()
                                   .Ret<F32>()  // out
                                   .Ret<F32>()  // checkpoints
                                   .Attr<int64_t>("chunk")
@@ -671,16 +677,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(HmtSelectiveScanForward, ScanForward,
 // ... + dout, checkpoints -> du, ddelta, dA, dB, dC, dD, dbias, dz; dA (B, D, N), dD and
 // dbias (B, D) are per batch element (summed by the caller), dz a placeholder without z.
 XLA_FFI_DEFINE_HANDLER_SYMBOL(HmtSelectiveScanBackward, ScanBackward,
-                              ffi::Ffi::Bind()
-                                  .Ctx<ffi::ThreadPool>()
-                                  .Arg<F32>()  // u
-                                  .Arg<F32>()  // delta
-                                  .Arg<F32>()  // A
-                                  .Arg<F32>()  // B
-                                  .Arg<F32>()  // C
-                                  .Arg<F32>()  // D
-                                  .Arg<F32>()  // delta_bias
-                                  .Arg<F32>()  // z
+                              BindScanInputs()
                                   .Arg<F32>()  // dout
                                   .Arg<F32>()  // checkpoints
                                   .Ret<F32>()  // du
