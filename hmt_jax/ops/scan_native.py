@@ -30,6 +30,7 @@ import os
 import platform
 import shutil
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -111,6 +112,11 @@ def build_kernel(cxx: str | None = None, cache_dir: Path | None = None) -> Path:
     if lib.exists():
         return lib
     cache.mkdir(parents=True, exist_ok=True)
+    # a one-time pause of several seconds inside the first jit trace: say what it is
+    print(
+        f"hmt_jax: compiling the native selective-scan kernel into {lib} (once per machine)",
+        file=sys.stderr,
+    )
     # compile to a private name and rename: parallel test workers may build at once
     fd, tmp = tempfile.mkstemp(prefix=lib.stem, suffix=".so.tmp", dir=cache)
     os.close(fd)
