@@ -307,3 +307,20 @@ assert max(errs) <= 1e-5, errs
            "HMT_JAX_KERNEL_CACHE": str(tmp_path), "JAX_PLATFORMS": "cpu"}  # fmt: skip
     proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
+
+
+@pytest.mark.skipif(not HAVE_CXX, reason="no C++ compiler ($CXX / c++): 'native' cannot be built")
+@pytest.mark.parametrize("parts", [2, 3])
+def test_native_backward_split_over_blocks(monkeypatch, parts):
+    """The backward with each problem's channel blocks split over several work items (what
+    a host with more cores than problems runs) gives the reference gradients."""
+    import hmt_jax.ops.scan_native as sn
+
+    monkeypatch.setattr(sn, "backward_parts", lambda problems, blocks: min(parts, blocks))
+    a = make_inputs(6, 2, 80, 16, 40, 2, with_d=True, with_z=True, with_bias=True)  # 3 blocks
+    cot = jnp.asarray(np.random.default_rng(3).standard_normal((2, 80, 40)), jnp.float32)
+    want, want_g = value_and_grads(IMPLS["reference"], a, True, cot)
+    got, got_g = value_and_grads(functools.partial(selective_scan_native, chunk=16), a, True, cot)
+    assert scale_error(got, want) <= TOL_F32
+    for k in want_g:
+        assert scale_error(got_g[k], want_g[k]) <= TOL_F32, k

@@ -194,13 +194,24 @@ def _scan_bwd(st, res, dout):
     b, d, _ = u.shape
     f32 = lambda shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
     # dA, dD, dbias come per batch element (no cross-thread sums in the kernel)
-    out = (f32(u.shape), f32(u.shape), f32((b,) + A.shape), f32(B.shape), f32(C.shape),
-           f32((b, d)), f32((b, d)), f32(z.shape))  # fmt: skip
+    parts = backward_parts(b * B.shape[1], ckpt.shape[2])
+    out = (f32(u.shape), f32(u.shape), f32((b,) + A.shape), f32((parts,) + B.shape),
+           f32((parts,) + C.shape), f32((b, d)), f32((b, d)), f32(z.shape))  # fmt: skip
     call = jax.ffi.ffi_call("hmt_selective_scan_bwd", out, vmap_method="sequential")
     du, ddelta, dA, dB, dC, dD, dbias, dz = call(
         u, delta, A, B, C, D, bias, z, dout.astype(jnp.float32), ckpt, **_attrs(st)
     )
-    return du, ddelta, dA.sum(0), dB, dC, dD.sum(0), dz, dbias.sum(0)
+    return du, ddelta, dA.sum(0), dB.sum(0), dC.sum(0), dD.sum(0), dz, dbias.sum(0)
+
+
+def backward_parts(problems: int, blocks: int) -> int:
+    """How many ranges of 16-channel blocks the backward splits each (batch, group) problem
+    into: enough for one work item per core (a 16-core host at B=1 with 4 scan directions
+    would otherwise run 4 threads), and 1 where the problems already cover the cores. Each
+    part adds a (B, G, N, L) partial of dB and dC (summed here); on the 2-core machine a
+    split that was not needed cost more in page faults of those buffers than it gained."""
+    cores = os.cpu_count() or 1
+    return max(1, min(blocks, -(-cores // problems)))
 
 
 _scan.defvjp(_scan_fwd, _scan_bwd)

@@ -392,11 +392,13 @@ template <int NS>
 void backward_problem(const Dims& s, const float* u, const float* delta, const float* A,
                       const float* Bm, const float* Cm, const float* Dp, const float* biasp,
                       const float* z, const float* dout, const float* ckpt, const Grads& gr,
-                      int64_t bg) {
+                      int64_t parts, int64_t item) {
   constexpr int GF = group_fwd<NS>(), GB = group_bwd<NS>();
   const int64_t n = s.n;
   const int64_t T = s.chunk;
-  const int64_t nb = s.nblk;
+  // this item's channel blocks [b0, b1) of problem bg; it writes partial dB / dC number part
+  const int64_t bg = item / parts, part = item % parts;
+  const int64_t b0 = part * s.nblk / parts, b1 = (part + 1) * s.nblk / parts, nb = b1 - b0;
 
   std::vector<vf> a2(nb * n), adj(nb * n, vf{}), dAacc(nb * n, vf{});
   std::vector<vf> dDacc(nb, vf{}), dbacc(nb, vf{}), dskip(nb), bias(nb), x0(n);
@@ -408,11 +410,11 @@ void backward_problem(const Dims& s, const float* u, const float* delta, const f
   // fit in registers and were reloaded for every broadcast)
   std::vector<float> bt(T * n), ct(T * n);
   Prefetch pf;
-  for (int64_t blk = 0; blk < nb; ++blk) {
-    const Block k = block_of(s, bg, blk, Bm, Cm);
-    load_a2(A, n, k.d0, k.width, &a2[blk * n]);
-    dskip[blk] = load_lanes(Dp, k.d0, k.width);
-    bias[blk] = load_lanes(biasp, k.d0, k.width);
+  for (int64_t i = 0; i < nb; ++i) {
+    const Block k = block_of(s, bg, b0 + i, Bm, Cm);
+    load_a2(A, n, k.d0, k.width, &a2[i * n]);
+    dskip[i] = load_lanes(Dp, k.d0, k.width);
+    bias[i] = load_lanes(biasp, k.d0, k.width);
   }
   for (int64_t c = s.nchunks - 1; c >= 0; --c) {
     const int64_t l0 = c * T, steps = std::min(T, s.l - l0);
@@ -425,17 +427,18 @@ void backward_problem(const Dims& s, const float* u, const float* delta, const f
           ct[t * n + j] = Cc[j * s.l + t];
         }
     }
-    for (int64_t blk = 0; blk < nb; ++blk) {
+    for (int64_t i = 0; i < nb; ++i) {
+      const int64_t blk = b0 + i;
       const Block k = block_of(s, bg, blk, Bm, Cm);
-      const vf* a2b = &a2[blk * n];
-      const vf dsk = dskip[blk];
+      const vf* a2b = &a2[i * n];
+      const vf dsk = dskip[i];
       pf.reset(0);
       {  // the next (block, chunk) in this loop order: the following block, or the previous
          // chunk's first block (and its B/C)
-        const bool last = blk + 1 == nb;
+        const bool last = blk + 1 == b1;
         const int64_t pc = last ? c - 1 : c;
         if (pc >= 0) {
-          const Block nk = block_of(s, bg, last ? 0 : blk + 1, Bm, Cm);
+          const Block nk = block_of(s, bg, last ? b0 : blk + 1, Bm, Cm);
           const int64_t pl = pc * T;
           pf.reset(std::min(T, s.l - pl));
           pf.add(u + nk.row0 + pl, s.l, nk.width);
@@ -448,11 +451,11 @@ void backward_problem(const Dims& s, const float* u, const float* delta, const f
           }
         }
       }
-      std::memcpy(x0.data(), ckpt + (((bg * nb + blk) * s.nchunks + c) * n) * W,
+      std::memcpy(x0.data(), ckpt + (((bg * s.nblk + blk) * s.nchunks + c) * n) * W,
                   n * sizeof(vf));
       load_tile(u + k.row0 + l0, s.l, k.width, steps, ut.data());
       load_tile(delta + k.row0 + l0, s.l, k.width, steps, dt.data());
-      discretise(s, bias[blk], steps, dt.data(), sig.data());
+      discretise(s, bias[i], steps, dt.data(), sig.data());
       load_tile(dout + k.row0 + l0, s.l, k.width, steps, dyt.data());
 
       if (s.has_z) {  // out = y silu(z): dy = dout silu(z); dz = dout silu'(z) y, y below
@@ -467,7 +470,7 @@ void backward_problem(const Dims& s, const float* u, const float* delta, const f
       // recompute the chunk's decays and a x[l-1] (and with a gate the pre-gate output);
       // dC needs only the states and dy, so its sums are formed here too. The first block
       // of a chunk writes the partial sums, the others add to them.
-      const bool first = blk == 0;
+      const bool first = i == 0;
       for (int64_t j0 = 0; j0 < n; j0 += GF) {
         vf cur[GF];
         for (int j = 0; j < GF; ++j) cur[j] = x0[j0 + j];
@@ -503,8 +506,8 @@ void backward_problem(const Dims& s, const float* u, const float* delta, const f
       for (int64_t j0 = 0; j0 < n; j0 += GB) {
         vf carry[GB], dacc[GB];
         for (int j = 0; j < GB; ++j) {
-          carry[j] = adj[blk * n + j0 + j];
-          dacc[j] = dAacc[blk * n + j0 + j];
+          carry[j] = adj[i * n + j0 + j];
+          dacc[j] = dAacc[i * n + j0 + j];
         }
         const vf* a2g = a2b + j0;
         for (int64_t t = steps - 1; t >= 0; --t) {
@@ -528,8 +531,8 @@ void backward_problem(const Dims& s, const float* u, const float* delta, const f
           hb[t] = hbt;
         }
         for (int j = 0; j < GB; ++j) {
-          adj[blk * n + j0 + j] = carry[j];
-          dAacc[blk * n + j0 + j] = dacc[j];
+          adj[i * n + j0 + j] = carry[j];
+          dAacc[i * n + j0 + j] = dacc[j];
         }
       }
       vf dDsum = vf{}, dbsum = vf{};
@@ -542,14 +545,15 @@ void backward_problem(const Dims& s, const float* u, const float* delta, const f
         dbsum += g;
         dDsum += dyl * ul;
       }
-      dDacc[blk] += dDsum;
-      dbacc[blk] += dbsum;
+      dDacc[i] += dDsum;
+      dbacc[i] += dbsum;
       store_tile(hb.data(), k.width, steps, gr.du + k.row0 + l0, s.l);
       store_tile(sa.data(), k.width, steps, gr.ddelta + k.row0 + l0, s.l);
     }
     // the deferred sums over channels: one horizontal sum per (position, state)
-    float* dBp = gr.dB + bg * s.n * s.l + l0;
-    float* dCp = gr.dC + bg * s.n * s.l + l0;
+    const int64_t partial = part * s.b * s.g * s.n * s.l;
+    float* dBp = gr.dB + partial + bg * s.n * s.l + l0;
+    float* dCp = gr.dC + partial + bg * s.n * s.l + l0;
     for (int64_t t = 0; t < steps; ++t)
       for (int64_t j = 0; j < n; ++j) {
         dBp[j * s.l + t] = hsum(dbp[t * n + j]);
@@ -557,13 +561,13 @@ void backward_problem(const Dims& s, const float* u, const float* delta, const f
       }
   }
   const int64_t b = bg / s.g;
-  for (int64_t blk = 0; blk < nb; ++blk) {
-    const Block k = block_of(s, bg, blk, Bm, Cm);
+  for (int64_t i = 0; i < nb; ++i) {
+    const Block k = block_of(s, bg, b0 + i, Bm, Cm);
     for (int lane = 0; lane < k.width; ++lane) {
       const int64_t ch = b * s.d + k.d0 + lane;
-      for (int64_t j = 0; j < n; ++j) gr.dA[ch * n + j] = dAacc[blk * n + j][lane];
-      gr.dD[ch] = dDacc[blk][lane];
-      gr.dbias[ch] = dbacc[blk][lane];
+      for (int64_t j = 0; j < n; ++j) gr.dA[ch * n + j] = dAacc[i * n + j][lane];
+      gr.dD[ch] = dDacc[i][lane];
+      gr.dbias[ch] = dbacc[i][lane];
     }
   }
   store_fence();
@@ -638,10 +642,18 @@ ffi::Error ScanBackward(ffi::ThreadPool pool, F32 u, F32 delta, F32 A, F32 Bm, F
   const Grads gr{du->typed_data(), ddelta->typed_data(), dA->typed_data(),
                  dB->typed_data(), dC->typed_data(),     dD->typed_data(),
                  dbias->typed_data(), dz->typed_data()};
+  // dB and dC come as `parts` partial sums (the caller sums them): with fewer (batch, group)
+  // problems than threads each problem's channel blocks are split over that many items
+  const int64_t per = s.b * s.g * s.n * s.l;
+  const int64_t nbc = static_cast<int64_t>(dB->element_count());
+  const int64_t parts = nbc / per;
+  if (parts < 1 || parts > s.nblk || parts * per != nbc ||
+      static_cast<int64_t>(dC->element_count()) != nbc)
+    return ffi::Error::InvalidArgument("dB / dC must be (parts, B, G, N, L), parts <= blocks");
   dispatch_n(s.n, [&](auto ns) {
-    parallel_for(pool, s.b * s.g, [&](int64_t bg) {
+    parallel_for(pool, s.b * s.g * parts, [&](int64_t item) {
       backward_problem<decltype(ns)::value>(s, pu, pd, pa, pb, pc, pD, pbias, pz, pdo, pk, gr,
-                                            bg);
+                                            parts, item);
     });
   });
   return ffi::Error::Success();
@@ -683,8 +695,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(HmtSelectiveScanBackward, ScanBackward,
                                   .Ret<F32>()  // du
                                   .Ret<F32>()  // ddelta
                                   .Ret<F32>()  // dA
-                                  .Ret<F32>()  // dB
-                                  .Ret<F32>()  // dC
+                                  .Ret<F32>()  // dB, partial sums (parts, B, G, N, L)
+                                  .Ret<F32>()  // dC, likewise
                                   .Ret<F32>()  // dD
                                   .Ret<F32>()  // dbias
                                   .Ret<F32>()  // dz
