@@ -278,6 +278,16 @@ def test_native_build_error_names_the_compiler(tmp_path):
 
 
 @pytest.mark.skipif(not HAVE_CXX, reason="no C++ compiler ($CXX / c++): 'native' cannot be built")
+def test_native_unwritable_cache_is_a_build_error(tmp_path):
+    """A cache that cannot be written is a KernelBuildError (auto then falls back to fused),
+    not an OSError escaping from the first trace."""
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(KernelBuildError, match="HMT_JAX_KERNEL_CACHE"):
+        build_kernel(cache_dir=blocker / "kernels")
+
+
+@pytest.mark.skipif(not HAVE_CXX, reason="no C++ compiler ($CXX / c++): 'native' cannot be built")
 def test_native_portable_path(tmp_path):
     """The kernel without AVX-512 (its portable vector code: other exp, loads and stores)
     against the reference, in a subprocess (the FFI targets are registered once a process)."""

@@ -102,24 +102,31 @@ def build_kernel(cxx: str | None = None, cache_dir: Path | None = None) -> Path:
         version = subprocess.run([exe, "--version"], capture_output=True, text=True).stdout
     except OSError as e:
         raise KernelBuildError(f"cannot run the C++ compiler {exe}: {e}") from None
+    try:
+        source = SOURCE.read_text()
+    except OSError as e:
+        raise KernelBuildError(f"the kernel source is missing ({e}); reinstall hmt_jax") from None
     key = hashlib.sha256(
-        "\0".join(
-            [SOURCE.read_text(), version, " ".join(FLAGS), jax.__version__, _cpu_id()]
-        ).encode()
+        "\0".join([source, version, " ".join(FLAGS), jax.__version__, _cpu_id()]).encode()
     ).hexdigest()[:16]
     cache = cache_dir or _cache_dir()
     lib = cache / f"selective_scan_cpu_{key}.so"
     if lib.exists():
         return lib
-    cache.mkdir(parents=True, exist_ok=True)
     # a one-time pause of several seconds inside the first jit trace: say what it is
     print(
         f"hmt_jax: compiling the native selective-scan kernel into {lib} (once per machine)",
         file=sys.stderr,
     )
-    # compile to a private name and rename: parallel test workers may build at once
-    fd, tmp = tempfile.mkstemp(prefix=lib.stem, suffix=".so.tmp", dir=cache)
-    os.close(fd)
+    try:  # compile to a private name and rename: parallel test workers may build at once
+        cache.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=lib.stem, suffix=".so.tmp", dir=cache)
+        os.close(fd)
+    except OSError as e:
+        raise KernelBuildError(
+            f"cannot write the kernel cache {cache} ({e}); set $HMT_JAX_KERNEL_CACHE to a "
+            "writable folder"
+        ) from None
     cmd = [exe, *FLAGS, f"-I{include}", str(SOURCE), "-o", tmp]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode:
