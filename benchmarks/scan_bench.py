@@ -125,7 +125,7 @@ import jax.numpy as jnp  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hmt_jax.ops import IMPLS, auto_impl, selective_scan  # noqa: E402
+from hmt_jax.ops import IMPLS, auto_impl, runnable_impls, selective_scan  # noqa: E402
 from hmt_jax.tools.machine import cpu_model  # noqa: E402
 
 
@@ -246,9 +246,7 @@ def main(argv=None) -> int:
         print_markdown(json.loads(args.markdown.read_text()))
         return 0
     if args.impls is None:
-        from hmt_jax.ops.scan_native import native_available
-
-        args.impls = [i for i in IMPLS if i != "native" or native_available()]
+        args.impls = runnable_impls()
     if args.quick:
         args.stages, args.batches, args.repeats = [1], [1], 3
 

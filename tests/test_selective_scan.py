@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from conftest import fixture_paths
 
-from hmt_jax.ops import IMPLS, auto_impl, selective_scan
+from hmt_jax.ops import IMPLS, auto_impl, runnable_impls, selective_scan
 from hmt_jax.ops.scan_associative import make_chunked
 from hmt_jax.ops.scan_fused import make_fused
 from hmt_jax.ops.scan_native import (
@@ -256,6 +256,7 @@ def test_dispatch_errors_and_auto():
     assert auto_impl("cpu") == ("native" if native_available() else "fused")
     assert auto_impl("cpu", exportable=True) == "fused"
     assert auto_impl("gpu") == "associative"
+    assert runnable_impls() == [k for k in IMPLS if k != "native" or native_available()]
     assert auto_impl() in IMPLS
     y_auto = selective_scan(*args)
     y_ref = selective_scan(*args, impl="reference")

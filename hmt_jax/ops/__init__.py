@@ -8,6 +8,7 @@ from hmt_jax.ops.selective_scan import (
     auto_impl,
     cross_merge,
     cross_scan,
+    runnable_impls,
     selective_scan,
     selective_scan_reference,
 )
@@ -20,6 +21,7 @@ __all__ = [
     "auto_impl",
     "cross_merge",
     "cross_scan",
+    "runnable_impls",
     "selective_scan",
     "selective_scan_reference",
 ]

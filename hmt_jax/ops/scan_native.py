@@ -43,7 +43,6 @@ from hmt_jax.ops.scan_common import check_shapes, core_reference, selective_scan
 __all__ = [
     "selective_scan_native",
     "selective_scan_reference",
-    "native_core",
     "core_reference",
     "native_available",
     "build_kernel",
@@ -250,11 +249,3 @@ def selective_scan_native(
     st = (int(max(1, chunk)), bool(delta_softplus), z is not None)
     out = _scan(f32(u), f32(delta), f32(A), Bg, Cg, Df, zz, bias, st)
     return out.astype(u.dtype)
-
-
-def native_core(u, delta, A, B, C):
-    """The scan core alone: u, delta (B, D, L) f32; A (D, N); B, C (B, G, N, L) -> y (B, D, L).
-
-    ``core_reference``'s twin (no bias, softplus, skip or gate).
-    """
-    return selective_scan_native(u, delta, A, B, C)

@@ -37,6 +37,7 @@ __all__ = [
     "IMPLS",
     "AUTO",
     "auto_impl",
+    "runnable_impls",
     "PallasConfig",
 ]
 
@@ -72,6 +73,11 @@ def auto_impl(backend: str | None = None, *, exportable: bool = False) -> str:
     if impl == "native" and (exportable or not native_available()):
         impl = EXPORTABLE["native"]
     return impl
+
+
+def runnable_impls() -> list[str]:
+    """The ``IMPLS`` names that can run here: all but ``native`` where its kernel cannot."""
+    return [name for name in IMPLS if name != "native" or native_available()]
 
 
 def selective_scan(

@@ -53,19 +53,19 @@ def run_impl(impl: str, arrays: dict, softplus: bool, cotangent):
 
 
 def check_selective_scan(fx: Fixture) -> list[Comparison]:
-    from hmt_jax.ops import IMPLS
-    from hmt_jax.ops.scan_native import native_available
+    from hmt_jax.ops import IMPLS, runnable_impls
 
     arrays, softplus = _scan_inputs(fx)
     want_out = fx["output/out"]
     cot = fx["cotangent"]
     want_grads = {k: fx[f"grad/{k}"] for k in arrays}
     comps: list[Comparison] = []
+    runnable = runnable_impls()
     for impl in IMPLS:
-        if impl == "native" and not native_available():
+        if impl not in runnable:
             print(
-                "selective_scan: 'native' not checked: its C++ kernel does not build here "
-                "(hmt_jax.ops.scan_native.build_kernel() says why)",
+                f"selective_scan: {impl!r} not checked: it cannot run here "
+                "(for 'native': hmt_jax.ops.scan_native.build_kernel() says why)",
                 file=sys.stderr,
             )
             continue
