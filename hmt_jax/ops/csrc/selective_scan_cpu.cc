@@ -9,7 +9,7 @@
 // Layout: 16 channels of one (batch, group) problem share a vector (lanes = channels), so
 // the state x[n] of a block is N vectors, exp(delta A) is a vector op per n, the sums over n
 // (y, and the delta/u gradients) are vertical adds, and only the B/C gradients (sums over
-// channels) need horizontal sums, which are deferred to once per chunk and position.
+// channels) need horizontal sums: per position, a group's 2 x 8 of them in one transpose.
 // Shapes (row-major, float32): u, delta, y (B, D, L); A (D, N); Bm, Cm (B, G, N, L);
 // checkpoints (B, G, nblk, nchunks, N, 16) with nblk = ceil((D / G) / 16).
 
@@ -114,15 +114,36 @@ inline vf softplus(vf x, vf* sig) {
   return (x > 0.0f ? x : vf{}) + l1p;
 }
 
-// A tree of halves, not a left-to-right loop: without -ffast-math the compiler must keep a
-// loop's 15 dependent adds, and these sums run once per (position, state) in the backward.
-inline float hsum(vf v) {
-  typedef float v8 __attribute__((vector_size(8 * sizeof(float))));
-  typedef float v4 __attribute__((vector_size(4 * sizeof(float))));
-  v8 h8 = __builtin_shufflevector(v, v, 0, 1, 2, 3, 4, 5, 6, 7) +
-          __builtin_shufflevector(v, v, 8, 9, 10, 11, 12, 13, 14, 15);
-  v4 h4 = __builtin_shufflevector(h8, h8, 0, 1, 2, 3) + __builtin_shufflevector(h8, h8, 4, 5, 6, 7);
-  return (h4[0] + h4[2]) + (h4[1] + h4[3]);
+// The sums of W vectors' lanes in one vector, r[k] = sum(v[k]): a transpose by halves
+// (each stage folds pairs of vectors, halving the lanes each one's partial sums take), 15
+// pairwise shuffles and adds instead of W horizontal sums or W partial-sum vectors kept in
+// memory. The backward's dB and dC sums over channels go through it once per position.
+constexpr int kRed = W / 2;
+static_assert(W == 16, "lane_sums is written for 16 lanes");
+inline vf fold(vf a, vf b, int stage) {
+  // stage 0: lanes 0-7 of the result sum a's halves, 8-15 b's; each later stage halves the
+  // segments again (4, 2, 1 lanes per vector)
+  switch (stage) {
+    case 0:
+      return __builtin_shufflevector(a, b, 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23) +
+             __builtin_shufflevector(a, b, 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31);
+    case 1:
+      return __builtin_shufflevector(a, b, 0, 1, 2, 3, 8, 9, 10, 11, 16, 17, 18, 19, 24, 25, 26, 27) +
+             __builtin_shufflevector(a, b, 4, 5, 6, 7, 12, 13, 14, 15, 20, 21, 22, 23, 28, 29, 30, 31);
+    case 2:
+      return __builtin_shufflevector(a, b, 0, 1, 4, 5, 8, 9, 12, 13, 16, 17, 20, 21, 24, 25, 28, 29) +
+             __builtin_shufflevector(a, b, 2, 3, 6, 7, 10, 11, 14, 15, 18, 19, 22, 23, 26, 27, 30, 31);
+    default:
+      return __builtin_shufflevector(a, b, 0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30) +
+             __builtin_shufflevector(a, b, 1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+  }
+}
+inline vf lane_sums(const vf* v) {
+  vf w8[8], w4[4], w2[2];
+  for (int m = 0; m < 8; ++m) w8[m] = fold(v[2 * m], v[2 * m + 1], 0);
+  for (int m = 0; m < 4; ++m) w4[m] = fold(w8[2 * m], w8[2 * m + 1], 1);
+  for (int m = 0; m < 2; ++m) w2[m] = fold(w4[2 * m], w4[2 * m + 1], 2);
+  return fold(w2[0], w2[1], 3);
 }
 
 // Runs fn(0..total-1) on XLA's intra-op pool and the calling thread. The caller takes work
@@ -393,7 +414,8 @@ void backward_problem(const Dims& s, const float* u, const float* delta, const f
                       const float* Bm, const float* Cm, const float* Dp, const float* biasp,
                       const float* z, const float* dout, const float* ckpt, const Grads& gr,
                       int64_t parts, int64_t item) {
-  constexpr int GF = group_fwd<NS>(), GB = group_bwd<NS>();
+  constexpr int GB = group_bwd<NS>();
+  static_assert(GB <= kRed, "a group's dB and dC sums share one vector");
   const int64_t n = s.n;
   const int64_t T = s.chunk;
   // this item's channel blocks [b0, b1) of problem bg; it writes partial dB / dC number part
@@ -402,8 +424,10 @@ void backward_problem(const Dims& s, const float* u, const float* delta, const f
 
   std::vector<vf> a2(nb * n), adj(nb * n, vf{}), dAacc(nb * n, vf{});
   std::vector<vf> dDacc(nb, vf{}), dbacc(nb, vf{}), dskip(nb), bias(nb), x0(n);
-  // per (position, state): decays a, a x[l-1], and the partial sums over channels of dB, dC
-  std::vector<vf> as(T * n), ps(T * n), dbp(T * n), dcp(T * n);
+  // one group's decays and states over a chunk; per (position, group) the sums over
+  // channels of dB and dC (lanes [0, GB) and [kRed, kRed + GB))
+  const int64_t ngroups = n / GB;
+  std::vector<vf> as(T * GB), xs((T + 1) * GB), bcs(T * ngroups);
   std::vector<vf> ut(T), dt(T), sig(T), dyt(T), zt(T), yp(T), sa(T), hb(T);
   // the chunk's B and C position-major, (T, N): every block reads them, and at a constant
   // offset from one pointer a step (from N rows a sequence apart, the row pointers did not
@@ -467,66 +491,60 @@ void backward_problem(const Dims& s, const float* u, const float* delta, const f
           yp[t] = dsk * ut[t];
         }
       }
-      // recompute the chunk's decays and a x[l-1] (and with a gate the pre-gate output);
-      // dC needs only the states and dy, so its sums are formed here too. The first block
-      // of a chunk writes the partial sums, the others add to them.
+      // Per group of GB states: recompute the chunk's decays a[l] and states x[l] from the
+      // checkpoint (xs[0] is the entry state, xs[l + 1] = x[l]), then run the adjoint
+      // h[l] = C[l] dy[l] + a[l+1] h[l+1] backwards over them. A group's tiles are
+      // (T + 1) x GB vectors, so they stay near L1 between the two passes.
       const bool first = i == 0;
-      for (int64_t j0 = 0; j0 < n; j0 += GF) {
-        vf cur[GF];
-        for (int j = 0; j < GF; ++j) cur[j] = x0[j0 + j];
-        const vf* a2g = a2b + j0;
-        for (int64_t t = 0; t < steps; ++t) {
-          if (j0 == 0) pf.step(t, steps);
-          const vf dl = dt[t], dlu = dl * ut[t];
-          const float* Bt = &bt[t * n + j0];
-          const float* Ct = &ct[t * n + j0];
-          vf acc = s.has_z ? yp[t] : vf{};
-          const vf dyl = dyt[t];
-          UNROLL_N
-          for (int j = 0; j < GF; ++j) {
-            const vf a = exp2v(dl * a2g[j]);
-            const vf p = a * cur[j];
-            cur[j] = p + dlu * Bt[j];
-            as[t * n + j0 + j] = a;
-            ps[t * n + j0 + j] = p;
-            const vf c = cur[j] * dyl;
-            dcp[t * n + j0 + j] = first ? c : dcp[t * n + j0 + j] + c;
-            if (s.has_z) acc += cur[j] * Ct[j];
-          }
-          if (s.has_z) yp[t] = acc;
-        }
-      }
-      if (s.has_z) {
-        for (int64_t t = 0; t < steps; ++t) zt[t] *= yp[t];
-        store_tile(zt.data(), k.width, steps, gr.dz + k.row0 + l0, s.l);
-      }
-
-      // adjoint, per group of states: h[l] = C[l] dy[l] + a[l+1] h[l+1], carry = a[l] h[l]
       for (int64_t t = 0; t < steps; ++t) sa[t] = hb[t] = vf{};
       for (int64_t j0 = 0; j0 < n; j0 += GB) {
+        const vf* a2g = a2b + j0;
+        {
+          vf cur[GB];
+          for (int j = 0; j < GB; ++j) xs[j] = cur[j] = x0[j0 + j];
+          for (int64_t t = 0; t < steps; ++t) {
+            if (j0 == 0) pf.step(t, steps);
+            const vf dl = dt[t], dlu = dl * ut[t];
+            const float* Bt = &bt[t * n + j0];
+            const float* Ct = &ct[t * n + j0];
+            vf acc = vf{};
+            UNROLL_N
+            for (int j = 0; j < GB; ++j) {
+              const vf a = exp2v(dl * a2g[j]);
+              cur[j] = a * cur[j] + dlu * Bt[j];
+              as[t * GB + j] = a;
+              xs[(t + 1) * GB + j] = cur[j];
+              if (s.has_z) acc += cur[j] * Ct[j];
+            }
+            if (s.has_z) yp[t] += acc;
+          }
+        }
         vf carry[GB], dacc[GB];
         for (int j = 0; j < GB; ++j) {
           carry[j] = adj[i * n + j0 + j];
           dacc[j] = dAacc[i * n + j0 + j];
         }
-        const vf* a2g = a2b + j0;
+        vf* bc = &bcs[j0 / GB];  // this group's (dB | dC) sums over channels, per position
         for (int64_t t = steps - 1; t >= 0; --t) {
           const vf dl = dt[t], dlu = dl * ut[t], dyl = dyt[t];
           const float* Bt = &bt[t * n + j0];
           const float* Ct = &ct[t * n + j0];
           vf sat = sa[t], hbt = hb[t];
+          vf part[2 * kRed];  // dB terms in [0, GB), dC terms in [kRed, kRed + GB)
           UNROLL_N
           for (int j = 0; j < GB; ++j) {
-            const vf a = as[t * n + j0 + j];
             const vf h = carry[j] + dyl * Ct[j];
-            const vf sj = h * ps[t * n + j0 + j];  // dL/d(delta A) of this state
+            carry[j] = as[t * GB + j] * h;
+            const vf sj = carry[j] * xs[t * GB + j];  // dL/d(delta A): h a x[l-1]
             dacc[j] += sj * dl;
             sat += sj * a2g[j];
             hbt += h * Bt[j];
-            const vf b = h * dlu;
-            dbp[t * n + j0 + j] = first ? b : dbp[t * n + j0 + j] + b;
-            carry[j] = a * h;
+            part[j] = h * dlu;
+            part[kRed + j] = xs[(t + 1) * GB + j] * dyl;
           }
+          for (int j = GB; j < kRed; ++j) part[j] = part[kRed + j] = vf{};
+          const vf r = lane_sums(part);
+          bc[t * ngroups] = first ? r : bc[t * ngroups] + r;
           sa[t] = sat;
           hb[t] = hbt;
         }
@@ -534,6 +552,10 @@ void backward_problem(const Dims& s, const float* u, const float* delta, const f
           adj[i * n + j0 + j] = carry[j];
           dAacc[i * n + j0 + j] = dacc[j];
         }
+      }
+      if (s.has_z) {
+        for (int64_t t = 0; t < steps; ++t) zt[t] *= yp[t];
+        store_tile(zt.data(), k.width, steps, gr.dz + k.row0 + l0, s.l);
       }
       vf dDsum = vf{}, dbsum = vf{};
       for (int64_t t = 0; t < steps; ++t) {
@@ -550,14 +572,17 @@ void backward_problem(const Dims& s, const float* u, const float* delta, const f
       store_tile(hb.data(), k.width, steps, gr.du + k.row0 + l0, s.l);
       store_tile(sa.data(), k.width, steps, gr.ddelta + k.row0 + l0, s.l);
     }
-    // the deferred sums over channels: one horizontal sum per (position, state)
+    // this chunk's dB, dC partials: lane k of a group's vector is its state k's sum
     const int64_t partial = part * s.b * s.g * s.n * s.l;
     float* dBp = gr.dB + partial + bg * s.n * s.l + l0;
     float* dCp = gr.dC + partial + bg * s.n * s.l + l0;
     for (int64_t t = 0; t < steps; ++t)
-      for (int64_t j = 0; j < n; ++j) {
-        dBp[j * s.l + t] = hsum(dbp[t * n + j]);
-        dCp[j * s.l + t] = hsum(dcp[t * n + j]);
+      for (int64_t gi = 0; gi < ngroups; ++gi) {
+        const vf r = bcs[t * ngroups + gi];
+        for (int j = 0; j < GB; ++j) {
+          dBp[(gi * GB + j) * s.l + t] = r[j];
+          dCp[(gi * GB + j) * s.l + t] = r[kRed + j];
+        }
       }
   }
   const int64_t b = bg / s.g;
