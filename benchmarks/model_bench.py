@@ -2,8 +2,8 @@
 
 Usage::
 
-    python benchmarks/model_bench.py              # small; reference, fused, associative (~4 min)
-    python benchmarks/model_bench.py --quick      # small, fused, fewer repeats (~1 min)
+    python benchmarks/model_bench.py              # small; reference fused associative native, 5 min
+    python benchmarks/model_bench.py --quick      # small, the auto scan, fewer repeats (~1 min)
     python benchmarks/model_bench.py --presets paper --impls fused associative   # ~4 min each
     python benchmarks/model_bench.py --json benchmarks/results/model_bench.json
     python benchmarks/model_bench.py --side-by-side [compare_bench.py options]   # all models
@@ -39,6 +39,7 @@ from tqdm import tqdm
 from hmt_jax.models import HMT, HMTConfig, grasp_loss
 from hmt_jax.models.summary import count_params
 from hmt_jax.ops import IMPLS, auto_impl
+from hmt_jax.ops.scan_native import native_available
 from hmt_jax.tools.machine import cpu_model  # noqa: E402
 
 
@@ -127,7 +128,8 @@ def main(argv=None) -> int:
         "--impls",
         nargs="+",
         default=None,
-        help="scan impls (default: reference fused associative; --quick: fused)",
+        help="scan impls (default: reference fused associative, and native where it builds; "
+        "--quick: auto, the one the library picks here)",
     )
     parser.add_argument("--in-channels", type=int, default=4)
     parser.add_argument(
@@ -144,7 +146,7 @@ def main(argv=None) -> int:
         "GB for its (B, K*E, L, N) scan arrays)",
     )
     parser.add_argument(
-        "--quick", action="store_true", help="small preset, fused scan, fewer repeats"
+        "--quick", action="store_true", help="small preset, the auto scan, fewer repeats"
     )
     parser.add_argument("--json", type=Path, default=None, help="write results here")
     parser.add_argument(
@@ -163,7 +165,8 @@ def main(argv=None) -> int:
         return compare_bench.main(args.side_by_side)
 
     presets = args.presets or ["small"]
-    impls = args.impls or (["fused"] if args.quick else ["reference", "fused", "associative"])
+    default = ["reference", "fused", "associative"] + (["native"] if native_available() else [])
+    impls = args.impls or ([auto_impl()] if args.quick else default)
     unknown = [i for i in impls if i not in IMPLS and i != "auto"]
     if unknown:
         parser.error(f"unknown --impls {unknown}; available: {sorted(IMPLS)} or auto")
