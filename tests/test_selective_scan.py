@@ -9,10 +9,12 @@ test_native_kernel_builds fails if one is and the build does not work).
 from __future__ import annotations
 
 import functools
+import json
 import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -335,3 +337,23 @@ def test_native_backward_split_over_blocks(monkeypatch, parts):
     assert scale_error(got, want) <= TOL_F32
     for k in want_g:
         assert scale_error(got_g[k], want_g[k]) <= TOL_F32, k
+
+
+@pytest.mark.skipif(not HAVE_CXX, reason="no C++ compiler ($CXX / c++): 'native' cannot be built")
+def test_native_ab_benchmark_runs(tmp_path):
+    """benchmarks/native_ab.py (kernel-version A/B) on two copies of the package's kernel:
+    same gradients exactly, a row per version, JSON written. Runs in a subprocess, since it
+    registers its own FFI targets."""
+    from hmt_jax.ops.scan_native import SOURCE
+
+    copy = tmp_path / "copy.cc"
+    copy.write_text(SOURCE.read_text())
+    out = tmp_path / "ab.json"
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "native_ab.py"
+    cmd = [sys.executable, str(script), str(SOURCE), str(copy), "--stage", "4", "--repeats", "2"]
+    proc = subprocess.run(cmd + ["--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["source"] for r in rows] == [str(SOURCE), str(copy)]
+    assert all(r["max_rel_grad_diff"] == 0.0 for r in rows)
+    assert all(r["fwd_ms"] > 0 and r["bwd_ms"] > 0 and r["ratio"] > 1 for r in rows)
