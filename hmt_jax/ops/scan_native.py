@@ -52,8 +52,9 @@ __all__ = [
 
 SOURCE = Path(__file__).with_name("csrc") / "selective_scan_cpu.cc"
 LANES = 16  # channels per vector in the kernel (its W)
-# Positions per checkpoint. The backward keeps 4 (chunk, N) tiles of vectors per problem:
-# 64 x 16 x 64 B x 4 = 256 KiB at N=16, which stays in L2; checkpoints are L/64 states.
+# Positions per checkpoint. The backward's tiles per group of 8 states are 2 x (chunk + 1) x 8
+# vectors (66 KiB at 64, about L1), its checkpoints L/64 states; 16, 32, 128 and 256 were
+# no faster (docs/scan.md).
 CHUNK = 64
 # $HMT_JAX_KERNEL_FLAGS adds flags (the tests build the portable path with -mno-avx512f).
 FLAGS = ("-O3", "-std=c++17", "-march=native", "-shared", "-fPIC") + tuple(
