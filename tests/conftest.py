@@ -15,6 +15,7 @@ os.environ.setdefault(
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 
 import jax  # noqa: E402
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
@@ -35,3 +36,47 @@ def jacquard_samples() -> Path:
     if not JACQUARD_SAMPLES.is_dir():
         pytest.skip(f"real Jacquard samples not found at {JACQUARD_SAMPLES} (../shared absent)")
     return JACQUARD_SAMPLES
+
+
+def tiny_export_model():
+    """(model, config): the tiny preset in eval mode, its quality head steepened and lifted:
+    a random network's quality map never reaches the 0.2 peak threshold, and the exports'
+    in-graph top-k needs peaks to find."""
+    from flax import nnx
+
+    from hmt_jax.config import Config
+    from hmt_jax.train_lib import build_model
+
+    config = Config(preset="tiny")
+    model = build_model(config, rngs=nnx.Rngs(0))
+    model.eval()
+    heads = model.decoder.heads
+    heads.kernel[...] = heads.kernel[...].at[..., 0].multiply(30.0)
+    heads.bias[...] = heads.bias[...].at[0].set(0.3)
+    return model, config
+
+
+def peak_images(n):
+    """(n, 64, 64, 4) inputs for tiny_export_model; seeds 0 and 1 each give a peak."""
+    keys = [jax.random.key(s) for s in range(n)]
+    return np.stack([np.asarray(jax.random.normal(k, (64, 64, 4))) for k in keys])
+
+
+def assert_matches_live(got, live, rel):
+    """An export's outputs against the live model's: maps within ``rel`` of each map's
+    largest magnitude, the same peaks, angle/width at them and corners likewise."""
+    for k in ("q", "angle", "width"):
+        scale = np.abs(live[k]).max()
+        np.testing.assert_allclose(got[k], live[k], rtol=0, atol=rel * scale, err_msg=k)
+    g, lg = got["grasps"], live["grasps"]
+    assert g.shape == lg.shape
+    np.testing.assert_array_equal(np.isnan(g), np.isnan(lg))
+    assert np.isfinite(lg[..., 0]).any(), "no peak at all: the grasp comparison says nothing"
+    # The peaks are the same pixels (a rounding-level change in q could only move a peak
+    # between two candidates equal to 1e-7 of scale); angle and width at them agree as the
+    # maps do.
+    np.testing.assert_array_equal(g[..., :2], lg[..., :2])
+    for i, k in ((2, "angle"), (3, "width"), (4, "width")):
+        atol = rel * np.abs(live[k]).max()
+        np.testing.assert_allclose(g[..., i], lg[..., i], rtol=0, atol=atol)
+    np.testing.assert_allclose(got["corners"], live["corners"], rtol=0, atol=rel * 64)

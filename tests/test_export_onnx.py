@@ -8,15 +8,13 @@ import sys
 import jax
 import numpy as np
 import pytest
-from flax import nnx
+from conftest import assert_matches_live, peak_images, tiny_export_model
 
 pytest.importorskip("jax2onnx", reason="ONNX export needs jax2onnx (the test extra)")
 pytest.importorskip("onnxruntime", reason="ONNX export needs onnxruntime (the test extra)")
 
 from hmt_jax import export, export_onnx  # noqa: E402
-from hmt_jax.config import Config  # noqa: E402
 from hmt_jax.predict import GraspPredictor  # noqa: E402
-from hmt_jax.train_lib import build_model  # noqa: E402
 
 K = 3
 # Float32 parity: onnxruntime and XLA sum the convolutions, matmuls and smoothing taps in
@@ -25,27 +23,10 @@ K = 3
 REL = 1e-5
 
 
-def _model():
-    config = Config(preset="tiny")
-    model = build_model(config, rngs=nnx.Rngs(0))
-    model.eval()
-    # A random network's quality map never reaches the 0.2 peak threshold; steepen and lift
-    # its quality head so the in-graph top-k has peaks to find.
-    heads = model.decoder.heads
-    heads.kernel[...] = heads.kernel[...].at[..., 0].multiply(30.0)
-    heads.bias[...] = heads.bias[...].at[0].set(0.3)
-    return model, config
-
-
-def _images(n):
-    keys = [jax.random.key(s) for s in range(n)]  # seeds 0 and 1 each have a peak
-    return np.stack([np.asarray(jax.random.normal(k, (64, 64, 4))) for k in keys])
-
-
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     """(model, config, path): the CLI's .onnx export of the tiny model, batch 1, top-3."""
-    model, config = _model()
+    model, config = tiny_export_model()
     out = tmp_path_factory.mktemp("onnx") / "model.onnx"
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr("hmt_jax.evaluate_lib.load_model", lambda path: (model, config))
@@ -54,46 +35,28 @@ def exported(tmp_path_factory):
     return model, config, out
 
 
-def _assert_matches_live(got, live):
-    for k in ("q", "angle", "width"):
-        scale = np.abs(live[k]).max()
-        np.testing.assert_allclose(got[k], live[k], rtol=0, atol=REL * scale, err_msg=k)
-    g, lg = got["grasps"], live["grasps"]
-    assert g.shape == lg.shape
-    np.testing.assert_array_equal(np.isnan(g), np.isnan(lg))
-    assert np.isfinite(lg[..., 0]).any(), "no peak at all: the grasp comparison says nothing"
-    # The peaks are the same pixels (a rounding-level change in q could only move a peak
-    # between two candidates equal to 1e-7 of scale); angle and width at them agree as the
-    # maps do.
-    np.testing.assert_array_equal(g[..., :2], lg[..., :2])
-    for i, k in ((2, "angle"), (3, "width"), (4, "width")):
-        atol = REL * np.abs(live[k]).max()
-        np.testing.assert_allclose(g[..., i], lg[..., i], rtol=0, atol=atol)
-    np.testing.assert_allclose(got["corners"], live["corners"], rtol=0, atol=REL * 64)
-
-
 def test_cli_export_runs_in_onnxruntime_like_the_live_model(exported):
     model, config, path = exported
     call, meta = export_onnx.load_onnx(path)
     assert (meta["image_size"], meta["in_channels"], meta["batch"]) == (64, 4, 1)
     assert meta["num_grasps"] == K and meta["scan_impl"] == "reference"
     live_fn = jax.jit(export.inference_fn(model, K))
-    for x in _images(2):
+    for x in peak_images(2):
         live = {k: np.asarray(v) for k, v in live_fn(x[None]).items()}
-        _assert_matches_live(call(x[None]), live)
+        assert_matches_live(call(x[None]), live, REL)
     with pytest.raises(ValueError, match=r"image must be \(1, 64, 64, 4\)"):
         call(np.zeros((2, 64, 64, 4), np.float32))
 
 
 def test_fused_scan_and_batch_two(tmp_path):
-    model, config = _model()
+    model, config = tiny_export_model()
     path = export_onnx.export_onnx(
         model, config, tmp_path / "b2.onnx", num_grasps=K, batch=2, scan_impl="fused"
     )
     call, meta = export_onnx.load_onnx(path)
-    x = _images(2)
+    x = peak_images(2)
     live = {k: np.asarray(v) for k, v in jax.jit(export.inference_fn(model, K))(x).items()}
-    _assert_matches_live(call(x), live)
+    assert_matches_live(call(x), live, REL)
     with pytest.raises(ValueError, match="does not convert to ONNX"):
         export_onnx.convert(model, config, scan_impl="associative")
 
