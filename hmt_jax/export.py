@@ -108,28 +108,63 @@ def exportable_scan_impl(model) -> str | None:
     only where it was compiled), so "auto" and "native" become what "auto" picks among the
     serialisable impls here (``fused`` on CPU): the same recurrence, the same outputs.
     """
-    from flax import nnx
-
     from hmt_jax.ops import EXPORTABLE, auto_impl
 
-    impls = {m.scan_impl for _, m in nnx.iter_modules(model) if hasattr(m, "scan_impl")}
-    if impls & {"auto", *EXPORTABLE}:
+    if _scan_impls(model) & {"auto", *EXPORTABLE}:
         return auto_impl(exportable=True)
     return None
 
 
+def _scan_impls(model) -> set[str]:
+    from flax import nnx
+
+    return {m.scan_impl for _, m in nnx.iter_modules(model) if hasattr(m, "scan_impl")}
+
+
 def export_model(
-    model, config, out: str | Path, num_grasps: int = 1, platforms=("cpu", "cuda")
+    model,
+    config,
+    out: str | Path,
+    num_grasps: int = 1,
+    platforms=("cpu", "cuda"),
+    scan_impl: str | None = None,
 ) -> Path:
-    """Serializes ``inference_fn(model)`` for ``platforms`` into the ``.hmt`` file ``out``."""
+    """Serializes ``inference_fn(model)`` for ``platforms`` into the ``.hmt`` file ``out``.
+
+    ``scan_impl``: None keeps the model's selective scan where it serialises and traces what
+    ``auto`` picks among the serialisable ones (``fused`` on CPU) in place of ``auto`` and
+    ``native``; an ``hmt_jax.ops.IMPLS`` name traces that one. ``"native"`` embeds the C++
+    CPU kernel as a custom call (batch-1 inference of the paper preset: 380 instead of 523 ms
+    on the machine of docs/deploy.md): CPU only, so ``platforms`` must be ``("cpu",)``, and
+    the loading process builds the kernel with its C++ compiler (``load_exported`` does).
+    """
+    from hmt_jax.ops import IMPLS
+
+    platforms = tuple(platforms)
+    impl = exportable_scan_impl(model) if scan_impl is None else scan_impl
+    if impl is not None and impl not in IMPLS:
+        raise ValueError(f"scan_impl={impl!r} is not one of {sorted(IMPLS)}")
+    checks, meta_scan = [], {"scan_impl": impl or ",".join(sorted(_scan_impls(model)))}
+    if impl == "native":
+        from hmt_jax.ops import scan_native
+
+        if platforms != ("cpu",):
+            raise ValueError(
+                f"scan_impl='native' is a CPU kernel: export it with platforms=('cpu',), not "
+                f"{platforms} (or leave scan_impl unset for a portable export)"
+            )
+        # a custom call with no compatibility promise from jax: the artifact records the
+        # kernel interface it was made with, and load_exported checks it
+        checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in scan_native.TARGETS]
+        meta_scan["native_kernel_abi"] = scan_native.KERNEL_ABI
     model.eval()
-    fn = jax.jit(inference_fn(model, num_grasps, scan_impl=exportable_scan_impl(model)))
+    fn = jax.jit(inference_fn(model, num_grasps, scan_impl=impl))
     (b,) = jax.export.symbolic_shape("b")
     spec = jax.ShapeDtypeStruct(
         (b, config.image_size, config.image_size, config.in_channels), jnp.float32
     )
-    exported = jax.export.export(fn, platforms=platforms)(spec)
-    meta = {**model_meta(config, num_grasps, "B"), "platforms": list(platforms)}
+    exported = jax.export.export(fn, platforms=platforms, disabled_checks=checks)(spec)
+    meta = {**model_meta(config, num_grasps, "B"), "platforms": list(platforms), **meta_scan}
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
@@ -138,10 +173,36 @@ def export_model(
     return out
 
 
+def _load_native_kernel(path: Path, meta: dict) -> None:
+    """Registers the C++ scan kernel an export made with scan_impl='native' calls."""
+    from hmt_jax.ops import scan_native
+
+    if meta.get("native_kernel_abi") != scan_native.KERNEL_ABI:
+        raise ValueError(
+            f"{path}: holds the native scan kernel of interface "
+            f"{meta.get('native_kernel_abi')}, this hmt_jax has {scan_native.KERNEL_ABI}: "
+            "export it again with this version"
+        )
+    if jax.default_backend() != "cpu":
+        raise ValueError(
+            f"{path}: holds the native CPU scan kernel; this process runs on "
+            f"{jax.default_backend()!r} (export without --scan-impl native for other devices)"
+        )
+    try:
+        scan_native.register_kernel()
+    except scan_native.KernelBuildError as e:
+        raise ValueError(
+            f"{path}: holds the native CPU scan kernel, which cannot be built here: {e}\n"
+            "export without --scan-impl native for a machine with no C++ compiler"
+        ) from None
+
+
 def load_exported(path: str | Path):
     """-> (call, meta): ``call(image (B, S, S, C) float32)`` returns the output dict.
 
-    Uses only jax, numpy and the standard library.
+    Uses only jax, numpy and the standard library, except for an export made with
+    ``scan_impl="native"``: that one builds and registers the C++ scan kernel first
+    (``hmt_jax.ops.scan_native``, a C++ compiler).
     """
     path = Path(path)
     try:
@@ -154,6 +215,8 @@ def load_exported(path: str | Path):
         raise ValueError(
             f"{path}: export format {meta.get('format_version')} is not {FORMAT_VERSION}"
         )
+    if meta.get("scan_impl") == "native":
+        _load_native_kernel(path, meta)
     exported = jax.export.deserialize(bytearray(blob))
 
     def call(image):
@@ -176,10 +239,18 @@ def main(argv=None) -> int:
         "--format", choices=("hmt", "onnx"), help="default: onnx for a .onnx --out, else hmt"
     )
     p.add_argument("--num-grasps", type=int, default=1)
-    p.add_argument("--platforms", default="cpu,cuda", help="hmt: comma-separated lowering targets")
+    p.add_argument(
+        "--platforms",
+        default=None,
+        help="hmt: comma-separated lowering targets (default cpu,cuda; --scan-impl native: cpu)",
+    )
     p.add_argument("--batch", type=int, default=1, help="onnx: the (fixed) batch size")
     p.add_argument(
-        "--scan-impl", default="reference", help="onnx: selective scan to export (reference|fused)"
+        "--scan-impl",
+        default=None,
+        help="selective scan in the export. onnx: reference (default) or fused. hmt: default "
+        "the model's, with fused for auto/native; native embeds the C++ CPU kernel (CPU only; "
+        "the loading machine needs a C++ compiler; docs/deploy.md)",
     )
     args = p.parse_args(argv)
     fmt = args.format or ("onnx" if Path(args.out).suffix.lower() == ".onnx" else "hmt")
@@ -187,15 +258,21 @@ def main(argv=None) -> int:
 
     model, config = load_model(args.checkpoint)
     if fmt == "onnx":
-        from hmt_jax.export_onnx import export_onnx
+        from hmt_jax.export_onnx import DEFAULT_SCAN_IMPL, export_onnx
 
+        scan_impl = args.scan_impl or DEFAULT_SCAN_IMPL
         out = export_onnx(
-            model, config, args.out, args.num_grasps, batch=args.batch, scan_impl=args.scan_impl
+            model, config, args.out, args.num_grasps, batch=args.batch, scan_impl=scan_impl
         )
     else:
-        out = export_model(
-            model, config, args.out, args.num_grasps, platforms=tuple(args.platforms.split(","))
-        )
+        default = "cpu" if args.scan_impl == "native" else "cpu,cuda"
+        platforms = tuple((args.platforms or default).split(","))
+        try:
+            out = export_model(
+                model, config, args.out, args.num_grasps, platforms, scan_impl=args.scan_impl
+            )
+        except ValueError as e:
+            p.error(str(e))
     size = out.stat().st_size / 2**20
     print(
         f"wrote {out} ({fmt}, {size:.1f} MiB): {config.model}/{config.preset}, "

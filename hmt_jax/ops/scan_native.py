@@ -47,7 +47,9 @@ __all__ = [
     "native_available",
     "build_kernel",
     "KernelBuildError",
+    "register_kernel",
     "CHUNK",
+    "KERNEL_ABI",
 ]
 
 SOURCE = Path(__file__).with_name("csrc") / "selective_scan_cpu.cc"
@@ -64,6 +66,9 @@ TARGETS = {
     "hmt_selective_scan_fwd": "HmtSelectiveScanForward",
     "hmt_selective_scan_bwd": "HmtSelectiveScanBackward",
 }
+# The targets' interface (operands, outputs, attributes). A .hmt export that holds the kernel
+# records it, and loading one made for another interface is refused: bump it on any change.
+KERNEL_ABI = 1
 
 
 class KernelBuildError(RuntimeError):
@@ -149,6 +154,13 @@ def _register() -> None:
         raise KernelBuildError(f"cannot load {path}: {e} (delete it to rebuild)") from None
     for name, symbol in TARGETS.items():
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
+
+
+def register_kernel() -> None:
+    """Builds (once per machine), loads and registers the kernel's FFI targets in this
+    process; raises KernelBuildError where that cannot be done. Tracing ``native`` does it
+    by itself; a deserialized ``jax.export`` that holds the kernel needs it first."""
+    _register()
 
 
 @functools.cache

@@ -1,0 +1,125 @@
+"""The .hmt export's selective scan: portable by default, the C++ kernel on request."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import zipfile
+
+import jax
+import numpy as np
+import pytest
+from conftest import assert_matches_live, peak_images, tiny_export_model
+
+from hmt_jax import export
+from hmt_jax.ops import scan_native
+
+HAVE_CXX = shutil.which("c++") is not None
+needs_cxx = pytest.mark.skipif(not HAVE_CXX, reason="no C++ compiler: 'native' cannot be built")
+K = 3
+# The live model and the exports run the same network on the same CPU; the fused export
+# differs from the native live model by the scan's exp (the kernel's polynomial vs XLA's,
+# both ~1 ulp) and by summation order: rounding only (measured 1e-7 of scale), so 1e-5.
+REL = 1e-5
+
+
+def _export_cli(tmp_path, model, config, *extra):
+    out = tmp_path / "model.hmt"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("hmt_jax.evaluate_lib.load_model", lambda path: (model, config))
+        rc = export.main(["--checkpoint", "x", "--out", str(out), "--num-grasps", str(K), *extra])
+    assert rc == 0
+    return out
+
+
+def _program_text(path) -> str:
+    with zipfile.ZipFile(path) as z:
+        return jax.export.deserialize(bytearray(z.read("model.jaxexport"))).mlir_module()
+
+
+@pytest.fixture(scope="module")
+def model():
+    return tiny_export_model()
+
+
+def _live(model, x):
+    fn = jax.jit(export.inference_fn(model[0], K))
+    return {k: np.asarray(v) for k, v in fn(x).items()}
+
+
+def test_default_export_is_portable(model, tmp_path):
+    """Without --scan-impl the artifact holds no custom call (fused in place of the live
+    model's auto/native) and lowers for CPU and CUDA."""
+    path = _export_cli(tmp_path, *model)
+    _, meta = export.load_exported(path)
+    assert meta["platforms"] == ["cpu", "cuda"]
+    assert meta["scan_impl"] == export.exportable_scan_impl(model[0]) == "fused"
+    assert "native_kernel_abi" not in meta
+    assert "hmt_selective_scan" not in _program_text(path)
+
+
+@needs_cxx
+def test_native_export_runs_in_a_fresh_process_like_the_live_model(model, tmp_path):
+    """--scan-impl native: the kernel is a custom call in the program; a new process (where
+    nothing registered the kernel before) loads it through load_exported and computes what
+    the live model does."""
+    path = _export_cli(tmp_path, *model, "--scan-impl", "native")
+    with zipfile.ZipFile(path) as z:
+        meta = json.loads(z.read("meta.json"))
+    assert meta["platforms"] == ["cpu"] and meta["scan_impl"] == "native"
+    assert meta["native_kernel_abi"] == scan_native.KERNEL_ABI
+    assert "hmt_selective_scan_fwd" in _program_text(path)
+
+    x = peak_images(2)
+    np.save(tmp_path / "x.npy", x)
+    script = f"""
+import numpy as np
+from hmt_jax.export import load_exported
+call, meta = load_exported({str(path)!r})
+np.savez({str(tmp_path / "out.npz")!r}, **call(np.load({str(tmp_path / "x.npy")!r})))
+"""
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = dict(np.load(tmp_path / "out.npz"))
+    assert_matches_live(got, _live(model, x), REL)
+
+
+@needs_cxx
+def test_fused_and_native_exports_agree(model, tmp_path):
+    fused = export.export_model(*model, tmp_path / "f.hmt", K, platforms=("cpu",))
+    native = export.export_model(*model, tmp_path / "n.hmt", K, ("cpu",), scan_impl="native")
+    x = peak_images(2)
+    assert_matches_live(export.load_exported(native)[0](x), export.load_exported(fused)[0](x), REL)
+
+
+def test_native_export_errors(model, tmp_path, capsys):
+    both = ("cpu", "cuda")
+    with pytest.raises(ValueError, match=r"CPU kernel: export it with platforms=\('cpu',\)"):
+        export.export_model(*model, tmp_path / "a.hmt", platforms=both, scan_impl="native")
+    with pytest.raises(ValueError, match="scan_impl='bogus' is not one of"):
+        export.export_model(*model, tmp_path / "b.hmt", scan_impl="bogus")
+    with pytest.raises(SystemExit):  # the CLI names the argument problem and exits 2
+        _export_cli(tmp_path, *model, "--scan-impl", "native", "--platforms", "cpu,cuda")
+    assert "platforms=('cpu',)" in capsys.readouterr().err
+
+
+@needs_cxx
+def test_native_export_load_errors(model, tmp_path, monkeypatch):
+    path = export.export_model(*model, tmp_path / "n.hmt", K, ("cpu",), scan_impl="native")
+    with zipfile.ZipFile(path) as z:
+        meta, blob = json.loads(z.read("meta.json")), z.read("model.jaxexport")
+    old = tmp_path / "old.hmt"
+    with zipfile.ZipFile(old, "w") as z:
+        z.writestr("meta.json", json.dumps({**meta, "native_kernel_abi": 0}))
+        z.writestr("model.jaxexport", blob)
+    with pytest.raises(ValueError, match="old.hmt: holds the native scan kernel of interface 0"):
+        export.load_exported(old)
+
+    def no_compiler():
+        raise scan_native.KernelBuildError("compiling failed: no c++")
+
+    monkeypatch.setattr(scan_native, "register_kernel", no_compiler)
+    with pytest.raises(ValueError, match="n.hmt: .*cannot be built here: compiling failed"):
+        export.load_exported(path)
