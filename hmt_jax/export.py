@@ -102,11 +102,12 @@ def model_meta(config, num_grasps: int, batch: str) -> dict:
 
 
 def exportable_scan_impl(model) -> str | None:
-    """The scan impl an export must trace instead of the model's, or None to keep it.
+    """The scan impl a default export traces instead of the model's, or None to keep it.
 
-    ``native`` is a C++ custom call that ``jax.export`` cannot serialise (and that exists
-    only where it was compiled), so "auto" and "native" become what "auto" picks among the
-    serialisable impls here (``fused`` on CPU): the same recurrence, the same outputs.
+    ``native`` is a C++ custom call with no ``jax.export`` compatibility promise that exists
+    only where it was compiled, so a portable export turns "auto" and "native" into what
+    "auto" picks among the serialisable impls here (``fused`` on CPU): the same recurrence,
+    the same outputs. ``export_model(..., scan_impl="native")`` keeps the kernel on request.
     """
     from hmt_jax.ops import EXPORTABLE, auto_impl
 

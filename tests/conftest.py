@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -21,6 +22,8 @@ import pytest  # noqa: E402
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 
 REPO = Path(__file__).resolve().parents[1]
+# Where the native C++ scan kernel can be built: a CPU backend and the compiler it uses.
+HAVE_CXX = jax.default_backend() == "cpu" and shutil.which(os.environ.get("CXX", "c++")) is not None
 FIXTURES = REPO / "tests" / "fixtures"
 # The real Jacquard sample pack lives beside the repository and is never copied into it.
 SHARED = Path(os.environ.get("HMT_SHARED", REPO.parent / "shared"))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 import zipfile
@@ -11,12 +10,11 @@ import zipfile
 import jax
 import numpy as np
 import pytest
-from conftest import assert_matches_live, peak_images, tiny_export_model
+from conftest import HAVE_CXX, assert_matches_live, peak_images, tiny_export_model
 
 from hmt_jax import export
 from hmt_jax.ops import scan_native
 
-HAVE_CXX = shutil.which("c++") is not None
 needs_cxx = pytest.mark.skipif(not HAVE_CXX, reason="no C++ compiler: 'native' cannot be built")
 K = 3
 # The live model and the exports run the same network on the same CPU; the fused export

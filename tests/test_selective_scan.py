@@ -11,7 +11,6 @@ from __future__ import annotations
 import functools
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -20,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import fixture_paths
+from conftest import HAVE_CXX, fixture_paths
 
 from hmt_jax.ops import IMPLS, auto_impl, runnable_impls, selective_scan
 from hmt_jax.ops.scan_associative import make_chunked
@@ -35,7 +34,6 @@ from hmt_jax.tools.checks_ops import run_impl
 from hmt_jax.tools.parity import load_fixture, scale_error
 
 # native is a CPU kernel: on a GPU backend (benchmarks/gpu_check.sh) it is not swept
-HAVE_CXX = jax.default_backend() == "cpu" and shutil.which(os.environ.get("CXX", "c++")) is not None
 SWEPT = ["reference", "associative", "chunked", "fused"] + (["native"] if HAVE_CXX else [])
 NAMES = ("u", "delta", "A", "B", "C", "D", "z", "delta_bias")
 # float32: every impl sums the same terms in another order; observed <= 5e-7 of scale, and

@@ -59,7 +59,8 @@ IMPLS = {
 # TPU entries are the XLA-native ``associative`` (it runs everywhere) until
 # benchmarks/gpu_check.sh has measured ``pallas`` on a GPU.
 AUTO = {"cpu": "native", "gpu": "associative", "tpu": "associative"}
-# Stand-ins for impls that are not plain XLA (a custom call jax.export cannot serialise).
+# Stand-ins for impls that are not plain XLA, in portable exports (a custom call that
+# jax.export refuses without an opt-in; hmt_jax.export keeps it only on request).
 EXPORTABLE = {"native": "fused"}
 
 
