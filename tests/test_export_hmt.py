@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import zipfile
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -121,3 +123,28 @@ def test_native_export_load_errors(model, tmp_path, monkeypatch):
     monkeypatch.setattr(scan_native, "register_kernel", no_compiler)
     with pytest.raises(ValueError, match="n.hmt: .*cannot be built here: compiling failed"):
         export.load_exported(path)
+
+
+@needs_cxx
+def test_native_export_made_on_two_devices_holds_the_plain_kernel(tmp_path):
+    """On several devices the kernel's calls are wrapped in custom_partitioning (a Python
+    callback no artifact can hold); an export made there must still hold the plain custom
+    call, so that a one-device process loads it."""
+    script = f"""
+import sys
+sys.path.insert(0, {str(Path(__file__).parent)!r})
+import jax
+from conftest import tiny_export_model
+from hmt_jax import export
+assert jax.device_count() == 2
+export.export_model(*tiny_export_model(), {str(tmp_path / "two.hmt")!r}, 3, ("cpu",), "native")
+"""
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    env["JAX_PLATFORMS"] = "cpu"
+    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    text = _program_text(tmp_path / "two.hmt")
+    assert "hmt_selective_scan_fwd" in text and "CustomSPMDPartitioning" not in text
+    model = tiny_export_model()
+    x = peak_images(2)
+    assert_matches_live(export.load_exported(tmp_path / "two.hmt")[0](x), _live(model, x), REL)

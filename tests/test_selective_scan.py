@@ -355,3 +355,56 @@ def test_native_ab_benchmark_runs(tmp_path):
     assert [r["source"] for r in rows] == [str(SOURCE), str(copy)]
     assert all(r["max_rel_grad_diff"] == 0.0 for r in rows)
     assert all(r["fwd_ms"] > 0 and r["bwd_ms"] > 0 and r["ratio"] > 1 for r in rows)
+
+
+TWO_DEVICE_NATIVE = r"""
+import jax, jax.numpy as jnp, numpy as np
+from hmt_jax import parallel
+from hmt_jax.ops import selective_scan
+assert jax.device_count() == 2, jax.devices()
+r = np.random.default_rng(0)
+b, d, l, n, g = 4, 40, 70, 16, 4
+shapes = [(b, d, l), (b, d, l), (d, n), (b, g, n, l), (b, g, n, l), (d,), (b, d, l), (d,)]
+args = [jnp.asarray(r.standard_normal(s) * 0.3, jnp.float32) for s in shapes]
+args[2] = -jnp.exp(args[2])
+batched = (0, 1, 3, 4, 6)  # u, delta, B, C, z
+sh = parallel.batch_sharding(parallel.make_mesh())
+sharded = [jax.device_put(a, sh) if i in batched else a for i, a in enumerate(args)]
+
+def loss(*a):
+    y = selective_scan(*a[:5], D=a[5], z=a[6], delta_bias=a[7], delta_softplus=True, impl="native")
+    return jnp.sum(y * jnp.cos(y)), y
+
+vg = jax.jit(jax.value_and_grad(loss, argnums=tuple(range(8)), has_aux=True))
+(_, y1), g1 = vg(*args)
+(_, y2), g2 = vg(*sharded)
+# the kernel runs per batch shard: nothing gathered, the output stays batch-sharded
+assert vg.lower(*sharded).compile().as_text().count("all-gather(") == 0
+assert y2.sharding.spec == jax.sharding.PartitionSpec("data"), y2.sharding
+np.testing.assert_array_equal(np.asarray(y1), np.asarray(y2))
+# dA, dD, dbias (and dB, dC over channels) are sums across the shards: summation order only
+for x, z in zip(g1, g2):
+    scale = float(jnp.max(jnp.abs(x)))
+    assert float(jnp.max(jnp.abs(x - z))) <= 1e-6 * scale, (float(jnp.max(jnp.abs(x - z))), scale)
+# vmap still works where the wrapper is in place (it loops over the mapped axis)
+f = lambda *a: jnp.sum(selective_scan(*a[:5], D=a[5], z=a[6], delta_bias=a[7], impl="native"))
+axes = tuple(0 if i in batched else None for i in range(8))
+stacked = [jnp.stack([a, 2 * a]) if i in batched else a for i, a in enumerate(args)]
+got = jax.jit(jax.vmap(jax.grad(f), in_axes=axes))(*stacked)
+want = jax.grad(f)(*[2 * a if i in batched else a for i, a in enumerate(args)])
+np.testing.assert_allclose(np.asarray(got[1]), np.asarray(want), rtol=1e-5, atol=1e-6)
+print("OK")
+"""
+
+
+@pytest.mark.skipif(not HAVE_CXX, reason="no C++ compiler ($CXX / c++): 'native' cannot be built")
+def test_native_on_two_devices_runs_per_batch_shard():
+    """On a batch-sharded mesh the C++ kernel runs per shard (custom_partitioning): no
+    all-gather, the output keeps the batch sharding, values and gradients equal one device's.
+    Two CPU devices in a subprocess (the device count is fixed when jax starts)."""
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    env["JAX_PLATFORMS"] = "cpu"
+    proc = subprocess.run(
+        [sys.executable, "-c", TWO_DEVICE_NATIVE], env=env, capture_output=True, text=True
+    )
+    assert proc.returncode == 0 and "OK" in proc.stdout, proc.stderr[-3000:]

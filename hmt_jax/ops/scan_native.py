@@ -186,16 +186,72 @@ def _attrs(st):
     return {"chunk": np.int64(chunk), "softplus": softplus, "has_z": has_z}
 
 
+def _f32(shape):
+    return jax.ShapeDtypeStruct(shape, jnp.float32)
+
+
+def _batch_split(call, arg_bdims, out_bdims):
+    """``call`` (arrays -> tuple of arrays, independent along the batch dimension given per
+    array, None for arrays without one) made shardable over the batch.
+
+    XLA cannot look into a custom call, so by default the SPMD partitioner gathers every
+    operand of one onto every device and runs the whole global batch there (measured: three
+    all-gathers for a batch-sharded scan on two CPU devices). custom_partitioning tells it
+    that the kernel runs per batch shard: operands keep their batch sharding, every other
+    dimension is replicated. On one device, ``call`` itself. (``jax.export`` lowers the
+    wrapper to the plain custom call: tests/test_export_hmt.py checks it on two devices.)
+    """
+    if jax.device_count() == 1:
+        return call
+    from jax.experimental.custom_partitioning import custom_partitioning
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    def shardings(mesh, shapes, bdims, axis):
+        return tuple(
+            NamedSharding(mesh, PartitionSpec(*[axis if i == bd else None for i in range(x.ndim)]))
+            for x, bd in zip(shapes, bdims, strict=True)
+        )
+
+    def batch_axis(arg_shapes):  # how the caller sharded u's batch dimension, if at all
+        spec = arg_shapes[0].sharding.spec
+        return spec[0] if len(spec) else None
+
+    def partition(mesh, arg_shapes, result_shape):
+        axis = batch_axis(arg_shapes)
+        outs = shardings(mesh, result_shape, out_bdims, axis)
+        return mesh, call, outs, shardings(mesh, arg_shapes, arg_bdims, axis)
+
+    def infer(mesh, arg_shapes, result_shape):
+        return shardings(mesh, result_shape, out_bdims, batch_axis(arg_shapes))
+
+    def rule(mesh, arg_shapes, result_shape):  # "b" is the batch factor; the rest stay apart
+        def dims(side, shapes, bdims):
+            return ", ".join(
+                " ".join("b" if i == bd else f"{side}{k}_{i}" for i in range(len(x.shape)))
+                for k, (x, bd) in enumerate(zip(shapes, bdims, strict=True))
+            )
+
+        return dims("i", arg_shapes, arg_bdims) + " -> " + dims("o", result_shape, out_bdims)
+
+    split = custom_partitioning(call)
+    split.def_partition(partition, infer_sharding_from_operands=infer, sharding_rule=rule)
+    # custom_partitioning has no batching rule; vmap runs it once per element instead
+    return jax.custom_batching.sequential_vmap(split)
+
+
 def _forward(u, delta, A, B, C, D, z, bias, st):
     _register()
-    b, d, length = u.shape
-    g, n = B.shape[1], A.shape[1]
-    out = (
-        jax.ShapeDtypeStruct((b, d, length), jnp.float32),
-        jax.ShapeDtypeStruct(_ckpt_shape(b, g, d // g, n, length, st[0]), jnp.float32),
-    )
-    call = jax.ffi.ffi_call("hmt_selective_scan_fwd", out, vmap_method="sequential")
-    return call(u, delta, A, B, C, D, bias, z, **_attrs(st))
+
+    def call(u, delta, A, B, C, D, bias, z):  # shapes are per shard when partitioned
+        b, d, length = u.shape
+        g, n = B.shape[1], A.shape[1]
+        out = (_f32((b, d, length)), _f32(_ckpt_shape(b, g, d // g, n, length, st[0])))
+        ffi = jax.ffi.ffi_call("hmt_selective_scan_fwd", out, vmap_method="sequential")
+        return ffi(u, delta, A, B, C, D, bias, z, **_attrs(st))
+
+    zb = 0 if st[2] else None  # z is a (1,) placeholder without a gate
+    split = _batch_split(call, (0, 0, None, 0, 0, None, None, zb), (0, 0))
+    return split(u, delta, A, B, C, D, bias, z)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(8,))
@@ -210,15 +266,21 @@ def _scan_fwd(u, delta, A, B, C, D, z, bias, st):
 
 def _scan_bwd(st, res, dout):
     u, delta, A, B, C, D, z, bias, ckpt = res
-    b, d, _ = u.shape
-    f32 = lambda shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
-    # dA, dD, dbias come per batch element (no cross-thread sums in the kernel)
-    parts = backward_parts(b * B.shape[1], ckpt.shape[2])
-    out = (f32(u.shape), f32(u.shape), f32((b,) + A.shape), f32((parts,) + B.shape),
-           f32((parts,) + C.shape), f32((b, d)), f32((b, d)), f32(z.shape))  # fmt: skip
-    call = jax.ffi.ffi_call("hmt_selective_scan_bwd", out, vmap_method="sequential")
-    du, ddelta, dA, dB, dC, dD, dbias, dz = call(
-        u, delta, A, B, C, D, bias, z, dout.astype(jnp.float32), ckpt, **_attrs(st)
+    # fixed from the global shapes: the kernel reads it from dB's leading dimension
+    parts = backward_parts(u.shape[0] * B.shape[1], ckpt.shape[2])
+
+    def call(u, delta, A, B, C, D, bias, z, dout, ckpt):  # per shard when partitioned
+        b, d, _ = u.shape
+        # dA, dD, dbias come per batch element (no cross-thread sums in the kernel)
+        out = (_f32(u.shape), _f32(u.shape), _f32((b,) + A.shape), _f32((parts,) + B.shape),
+               _f32((parts,) + C.shape), _f32((b, d)), _f32((b, d)), _f32(z.shape))  # fmt: skip
+        ffi = jax.ffi.ffi_call("hmt_selective_scan_bwd", out, vmap_method="sequential")
+        return ffi(u, delta, A, B, C, D, bias, z, dout, ckpt, **_attrs(st))
+
+    zb = 0 if st[2] else None
+    split = _batch_split(call, (0, 0, None, 0, 0, None, None, zb, 0, 0), (0, 0, 0, 1, 1, 0, 0, zb))
+    du, ddelta, dA, dB, dC, dD, dbias, dz = split(
+        u, delta, A, B, C, D, bias, z, dout.astype(jnp.float32), ckpt
     )
     return du, ddelta, dA.sum(0), dB.sum(0), dC.sum(0), dD.sum(0), dz, dbias.sum(0)
 
