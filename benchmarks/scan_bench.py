@@ -233,6 +233,11 @@ def main(argv=None) -> int:
     )  # fmt: skip
     p.add_argument("--no-torch", action="store_true")
     p.add_argument(
+        "--shard-batch", action="store_true",
+        help="shard the inputs' batch over all devices (data parallelism; e.g. with "
+        "XLA_FLAGS=--xla_force_host_platform_device_count=2 on a CPU)",
+    )  # fmt: skip
+    p.add_argument(
         "--max-gb", type=float, default=6.0,
         help="skip a case whose compiled program needs more memory than this",
     )  # fmt: skip
@@ -249,6 +254,10 @@ def main(argv=None) -> int:
         args.impls = runnable_impls()
     if args.quick:
         args.stages, args.batches, args.repeats = [1], [1], 3
+    if args.shard_batch and any(b % jax.device_count() for b in args.batches):
+        p.error(
+            f"--shard-batch: every --batches value must divide over {jax.device_count()} devices"
+        )
 
     from tqdm import tqdm
 
@@ -261,6 +270,8 @@ def main(argv=None) -> int:
         "cores": jax.local_device_count() if backend != "cpu" else __import__("os").cpu_count(),
         "jax": jax.__version__,
         "auto": auto_impl(),
+        "devices": jax.device_count(),
+        "shard_batch": args.shard_batch,
         "command": " ".join(["python", "benchmarks/scan_bench.py", *(argv or sys.argv[1:])]),
     }
     try:
@@ -295,6 +306,14 @@ def main(argv=None) -> int:
         # materialised (B, D, L, N) array pays (docs/scan.md)
         case["copy_GBps"] = copy_bandwidth(256 << 20, args.repeats) / 1e9
         inp, w = make_inputs(b, d, length)
+        if args.shard_batch:  # u, delta, B, C and the cotangent weights carry the batch
+            from hmt_jax import parallel
+
+            sh = parallel.batch_sharding(parallel.make_mesh())
+            inp = tuple(
+                jax.device_put(x, sh) if i in (0, 1, 3, 4) else x for i, x in enumerate(inp)
+            )
+            w = jax.device_put(w, sh)
         min_bytes = 4 * (2 * b * K * d * length + 2 * b * K * N * length + b * K * d * length)
         for impl in args.impls:
             bar.set_postfix_str(f"stage {stage} B={b} {impl}")
@@ -354,6 +373,7 @@ def print_table(info, results):
     print(
         f"\nbackend {info['backend']} ({info['device']}); CPU {info['cpu']}, "
         f"{info['cores']} cores; jax {info['jax']}; auto = {info['auto']}"
+        + (f"; batch sharded over {info['devices']} devices" if info.get("shard_batch") else "")
     )
     last = None
     for r in results:
