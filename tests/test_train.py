@@ -15,6 +15,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 import pytest
+from conftest import HAVE_CXX
 
 from hmt_jax.config import Config
 
@@ -169,13 +170,14 @@ def test_sigkill_mid_epoch_then_resume_equals_uninterrupted(data_dir, tmp_path):
 
 
 TWO_DEVICE_SCRIPT = r"""
+import sys
 import jax, jax.numpy as jnp, numpy as np, optax
 from flax import nnx
 from hmt_jax import parallel
 from hmt_jax.config import Config
 from hmt_jax.train_lib import build_model, build_optimizer, make_train_step
 assert jax.device_count() == 2, jax.devices()
-cfg = Config(preset="tiny", batch_size=4, scan_impl="fused")
+cfg = Config(preset="tiny", batch_size=4, scan_impl=sys.argv[1])
 rng = np.random.default_rng(0)
 batches = [{"image": rng.standard_normal((4, 64, 64, 4)).astype(np.float32),
             "target": rng.uniform(-1, 1, (4, 64, 64, 4)).astype(np.float32)} for _ in range(2)]
@@ -221,14 +223,18 @@ print("OK")
 """
 
 
-def test_two_devices_equal_one_device():
+# fused: plain XLA; native: the C++ kernel, which runs per batch shard (custom_partitioning)
+@pytest.mark.parametrize("scan_impl", ["fused", "native"])
+def test_two_devices_equal_one_device(scan_impl):
+    if scan_impl == "native" and not HAVE_CXX:
+        pytest.skip("no C++ compiler ($CXX / c++): 'native' cannot be built")
     env = {
         **os.environ,
         "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
         "JAX_PLATFORMS": "cpu",
     }
     proc = subprocess.run(
-        [sys.executable, "-c", TWO_DEVICE_SCRIPT],
+        [sys.executable, "-c", TWO_DEVICE_SCRIPT, scan_impl],
         cwd=REPO,
         env=env,
         capture_output=True,
