@@ -408,3 +408,20 @@ def test_native_on_two_devices_runs_per_batch_shard():
         [sys.executable, "-c", TWO_DEVICE_NATIVE], env=env, capture_output=True, text=True
     )
     assert proc.returncode == 0 and "OK" in proc.stdout, proc.stderr[-3000:]
+
+
+def test_auto_without_a_compiler_warns_and_runs_fused(tmp_path):
+    """Where the kernel cannot be built, auto still works (fused) and says why, once."""
+    code = """
+import warnings
+warnings.simplefilter("always")
+from hmt_jax.ops import auto_impl, runnable_impls
+print(auto_impl(), auto_impl(), "native" in runnable_impls())
+"""
+    env = {**os.environ, "CXX": "no-such-compiler-xyz", "HMT_JAX_KERNEL_CACHE": str(tmp_path)}
+    env["JAX_PLATFORMS"] = "cpu"
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.split() == ["fused", "fused", "False"]
+    assert proc.stderr.count("native CPU selective-scan kernel is unavailable") == 1
+    assert "no-such-compiler-xyz" in proc.stderr

@@ -32,6 +32,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import warnings
 from pathlib import Path
 
 import jax
@@ -166,12 +167,20 @@ def register_kernel() -> None:
 @functools.cache
 def native_available() -> bool:
     """Whether ``native`` can run here: the default backend is CPU and the kernel builds and
-    loads (False otherwise; never raises)."""
+    loads (False otherwise; never raises). A CPU where it does not build warns once, since
+    ``auto`` then runs ``fused``, several times slower there."""
     if jax.default_backend() != "cpu":
         return False
     try:
         _register()
-    except KernelBuildError:
+    except KernelBuildError as e:
+        reason = str(e).strip().splitlines()[0][:300]
+        warnings.warn(
+            f"hmt_jax: the native CPU selective-scan kernel is unavailable, so impl='auto' "
+            f"runs 'fused' (2-10x slower on CPU, docs/scan.md): {reason}",
+            RuntimeWarning,
+            stacklevel=2,
+        )
         return False
     return True
 
