@@ -58,6 +58,10 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("sources", type=Path, nargs="+", help="kernel .cc files (first: baseline)")
     p.add_argument("--stage", type=int, default=1, choices=sorted(STAGES))
+    p.add_argument(
+        "--d-inner", type=int, default=None,
+        help="channels per direction instead of the paper preset's for --stage (small: a third)",
+    )  # fmt: skip
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--chunk", type=int, default=scan_native.CHUNK)
     p.add_argument("--repeats", type=int, default=40, help="timed calls per version and kernel")
@@ -67,6 +71,7 @@ def main(argv=None) -> int:
         raise SystemExit("native_ab: the native kernel is CPU only")
 
     side, d = STAGES[args.stage]
+    d = args.d_inner or d
     length = side * side
     inputs, w = make_inputs_np(args.batch, d, length)
     u, delta, A, B, C, D, bias = (jnp.asarray(a) for a in inputs)
