@@ -24,6 +24,21 @@ jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE
 REPO = Path(__file__).resolve().parents[1]
 # Where the native C++ scan kernel can be built: a CPU backend and the compiler it uses.
 HAVE_CXX = jax.default_backend() == "cpu" and shutil.which(os.environ.get("CXX", "c++")) is not None
+needs_cxx = pytest.mark.skipif(
+    not HAVE_CXX, reason="no C++ compiler ($CXX / c++): 'native' cannot be built"
+)
+
+
+def two_cpu_devices_env() -> dict:
+    """The environment of a subprocess whose JAX has two CPU devices (the count is fixed
+    when jax starts, so multi-device checks run in a child process)."""
+    return {
+        **os.environ,
+        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+        "JAX_PLATFORMS": "cpu",
+    }
+
+
 FIXTURES = REPO / "tests" / "fixtures"
 # The real Jacquard sample pack lives beside the repository and is never copied into it.
 SHARED = Path(os.environ.get("HMT_SHARED", REPO.parent / "shared"))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import zipfile
@@ -12,12 +11,17 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from conftest import HAVE_CXX, assert_matches_live, peak_images, tiny_export_model
+from conftest import (
+    assert_matches_live,
+    needs_cxx,
+    peak_images,
+    tiny_export_model,
+    two_cpu_devices_env,
+)
 
 from hmt_jax import export
 from hmt_jax.ops import scan_native
 
-needs_cxx = pytest.mark.skipif(not HAVE_CXX, reason="no C++ compiler: 'native' cannot be built")
 K = 3
 # The live model and the exports run the same network on the same CPU; the fused export
 # differs from the native live model by the scan's exp (the kernel's polynomial vs XLA's,
@@ -139,9 +143,9 @@ from hmt_jax import export
 assert jax.device_count() == 2
 export.export_model(*tiny_export_model(), {str(tmp_path / "two.hmt")!r}, 3, ("cpu",), "native")
 """
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    env["JAX_PLATFORMS"] = "cpu"
-    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-c", script], env=two_cpu_devices_env(), capture_output=True, text=True
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     text = _program_text(tmp_path / "two.hmt")
     assert "hmt_selective_scan_fwd" in text and "CustomSPMDPartitioning" not in text

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import HAVE_CXX, fixture_paths
+from conftest import HAVE_CXX, fixture_paths, needs_cxx, two_cpu_devices_env
 
 from hmt_jax.ops import IMPLS, auto_impl, runnable_impls, selective_scan
 from hmt_jax.ops.scan_associative import make_chunked
@@ -263,7 +263,7 @@ def test_dispatch_errors_and_auto():
     assert scale_error(y_auto, y_ref) <= TOL_F32
 
 
-@pytest.mark.skipif(not HAVE_CXX, reason="no C++ compiler ($CXX / c++): 'native' cannot be built")
+@needs_cxx
 def test_native_kernel_builds():
     """Where a compiler exists the kernel must build, load and be what auto picks on CPU."""
     try:
@@ -278,7 +278,7 @@ def test_native_build_error_names_the_compiler(tmp_path):
         build_kernel(cxx="no-such-compiler-xyz", cache_dir=tmp_path)
 
 
-@pytest.mark.skipif(not HAVE_CXX, reason="no C++ compiler ($CXX / c++): 'native' cannot be built")
+@needs_cxx
 def test_native_unwritable_cache_is_a_build_error(tmp_path):
     """A cache that cannot be written is a KernelBuildError (auto then falls back to fused),
     not an OSError escaping from the first trace."""
@@ -288,7 +288,7 @@ def test_native_unwritable_cache_is_a_build_error(tmp_path):
         build_kernel(cache_dir=blocker / "kernels")
 
 
-@pytest.mark.skipif(not HAVE_CXX, reason="no C++ compiler ($CXX / c++): 'native' cannot be built")
+@needs_cxx
 def test_native_portable_path(tmp_path):
     """The kernel without AVX-512 (its portable vector code: other exp, loads and stores)
     against the reference, in a subprocess (the FFI targets are registered once a process)."""
@@ -320,7 +320,7 @@ assert max(errs) <= 1e-5, errs
     assert proc.returncode == 0, proc.stderr[-3000:]
 
 
-@pytest.mark.skipif(not HAVE_CXX, reason="no C++ compiler ($CXX / c++): 'native' cannot be built")
+@needs_cxx
 @pytest.mark.parametrize("parts", [2, 3])
 def test_native_backward_split_over_blocks(monkeypatch, parts):
     """The backward with each problem's channel blocks split over several work items (what
@@ -337,7 +337,7 @@ def test_native_backward_split_over_blocks(monkeypatch, parts):
         assert scale_error(got_g[k], want_g[k]) <= TOL_F32, k
 
 
-@pytest.mark.skipif(not HAVE_CXX, reason="no C++ compiler ($CXX / c++): 'native' cannot be built")
+@needs_cxx
 def test_native_ab_benchmark_runs(tmp_path):
     """benchmarks/native_ab.py (kernel-version A/B) on two copies of the package's kernel:
     same gradients exactly, a row per version, JSON written. Runs in a subprocess, since it
@@ -397,15 +397,16 @@ print("OK")
 """
 
 
-@pytest.mark.skipif(not HAVE_CXX, reason="no C++ compiler ($CXX / c++): 'native' cannot be built")
+@needs_cxx
 def test_native_on_two_devices_runs_per_batch_shard():
     """On a batch-sharded mesh the C++ kernel runs per shard (custom_partitioning): no
     all-gather, the output keeps the batch sharding, values and gradients equal one device's.
     Two CPU devices in a subprocess (the device count is fixed when jax starts)."""
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    env["JAX_PLATFORMS"] = "cpu"
     proc = subprocess.run(
-        [sys.executable, "-c", TWO_DEVICE_NATIVE], env=env, capture_output=True, text=True
+        [sys.executable, "-c", TWO_DEVICE_NATIVE],
+        env=two_cpu_devices_env(),
+        capture_output=True,
+        text=True,
     )
     assert proc.returncode == 0 and "OK" in proc.stdout, proc.stderr[-3000:]
 

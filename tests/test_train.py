@@ -15,7 +15,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 import pytest
-from conftest import HAVE_CXX
+from conftest import needs_cxx, two_cpu_devices_env
 
 from hmt_jax.config import Config
 
@@ -224,15 +224,9 @@ print("OK")
 
 
 # fused: plain XLA; native: the C++ kernel, which runs per batch shard (custom_partitioning)
-@pytest.mark.parametrize("scan_impl", ["fused", "native"])
+@pytest.mark.parametrize("scan_impl", ["fused", pytest.param("native", marks=needs_cxx)])
 def test_two_devices_equal_one_device(scan_impl):
-    if scan_impl == "native" and not HAVE_CXX:
-        pytest.skip("no C++ compiler ($CXX / c++): 'native' cannot be built")
-    env = {
-        **os.environ,
-        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
-        "JAX_PLATFORMS": "cpu",
-    }
+    env = two_cpu_devices_env()
     proc = subprocess.run(
         [sys.executable, "-c", TWO_DEVICE_SCRIPT, scan_impl],
         cwd=REPO,
