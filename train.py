@@ -18,6 +18,7 @@ import sys
 from hmt_jax.config import (
     DATASET_DEFAULTS,
     IOU_MODES,
+    LOSS_WEIGHTINGS,
     LR_SCHEDULES,
     MODALITIES,
     MODELS,
@@ -58,6 +59,24 @@ def parse_args(argv=None) -> tuple[Config, str]:
     p.add_argument("--batch-size", type=int)
     p.add_argument("--lr", type=float)
     p.add_argument("--lr-schedule", choices=LR_SCHEDULES, help="constant (paper) or cosine")
+    p.add_argument(
+        "--loss",
+        choices=LOSS_WEIGHTINGS,
+        help="mean: plain mean smooth L1 (paper); positive: plus the angle/width mean over grasp "
+        "pixels",
+    )
+    p.add_argument(
+        "--zoom",
+        type=float,
+        nargs=2,
+        metavar=("LO", "HI"),
+        help="training zoom range (1 1: none, the evaluation's scale); default: the protocol's",
+    )
+    p.add_argument(
+        "--train-scenes",
+        type=int,
+        help="synthetic_grasp: train on N new scenes rendered on the fly (0: the built split)",
+    )
     p.add_argument("--seed", type=int)
     p.add_argument("--num-workers", type=int, help="grain worker processes")
     p.add_argument("--max-steps-per-epoch", type=int, help="truncate epochs (quick checks)")

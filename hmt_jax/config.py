@@ -52,6 +52,8 @@ SPLITS = ("image", "object")
 MODELS = ("hmt", "grconvnet", "ggcnn2")
 IOU_MODES = ("raster", "polygon")
 LR_SCHEDULES = ("constant", "cosine")
+# hmt_jax.models.loss.LOSS_WEIGHTINGS: "mean" (the paper's), "positive" (ours, see loss.py).
+LOSS_WEIGHTINGS = ("mean", "positive")
 # Config fields passed to HMTConfig unchanged (train.py: --no-cnn, --no-transformer, ...).
 ABLATIONS = ("use_cnn", "use_transformer", "use_mamba", "use_skips")
 
@@ -69,6 +71,13 @@ class Config:
     fold: int | None = None  # with folds > 1: one fold only; None runs every fold.
     val_fraction: float = 0.1  # with folds == 1.
     image_size: int | None = None  # network input side; None: the preset's (tiny 64, else 224)
+    # Training zoom range (hmt_jax.data.transforms.Protocol.zoom); None: the protocol's own
+    # (U[0.5, 1], the reference loaders'). (1, 1): no zoom, the evaluation's scale.
+    zoom: tuple[float, float] | None = None
+    # synthetic_grasp only: >0 trains on this many new scenes of the family, rendered on the fly
+    # (hmt_jax.data.synthetic.SceneSource), instead of the built training split; validation
+    # stays the built split's.
+    train_scenes: int = 0
     num_workers: int = 0  # grain worker processes (0: in the main process).
     # Model.
     model: str = "hmt"
@@ -86,6 +95,9 @@ class Config:
     lr: float = 1e-3
     # "constant" (the paper's Adam) or "cosine" (5% warm-up, cosine decay to 1% of --lr).
     lr_schedule: str = "constant"
+    # "mean": the plain mean smooth L1 per map (GR-ConvNet's and the paper's loss); "positive":
+    # plus the angle and width maps' mean over grasp pixels (hmt_jax.models.loss).
+    loss: str = "mean"
     seed: int = 0
     max_steps_per_epoch: int | None = None  # truncate epochs (quick checks and tests).
     max_consecutive_nonfinite: int = 20  # this many skipped steps in a row stop the run.
@@ -117,12 +129,26 @@ class Config:
             bad("iou_mode", self.iou_mode, IOU_MODES)
         if self.lr_schedule not in LR_SCHEDULES:
             bad("lr_schedule", self.lr_schedule, LR_SCHEDULES)
+        if self.loss not in LOSS_WEIGHTINGS:
+            bad("loss", self.loss, LOSS_WEIGHTINGS)
+        if self.zoom is not None:
+            zoom = tuple(float(z) for z in self.zoom)
+            if len(zoom) != 2 or not 0.0 < zoom[0] <= zoom[1] <= 1.0:
+                raise ValueError(f"--zoom {self.zoom!r}: two values lo hi with 0 < lo <= hi <= 1")
+            object.__setattr__(self, "zoom", zoom)
         ablated = [name for name in ABLATIONS if not getattr(self, name)]
         if ablated and self.model != "hmt":
             flags = " ".join(f"--no-{name[4:]}" for name in ablated)
             raise ValueError(f"{flags}: ablations apply to --model hmt only, not {self.model!r}")
         if not (self.use_cnn or self.use_transformer or self.use_mamba):
             raise ValueError("--no-cnn --no-transformer --no-mamba: keep at least one branch")
+        if self.train_scenes < 0:
+            raise ValueError(f"--train-scenes {self.train_scenes}: must be >= 0")
+        if self.train_scenes and self.dataset != "synthetic_grasp":
+            raise ValueError(
+                f"--train-scenes {self.train_scenes}: fresh scenes exist only for "
+                f"synthetic_grasp, not {self.dataset}"
+            )
         if self.folds < 1:
             raise ValueError(f"--folds {self.folds}: must be >= 1")
         if self.fold is not None and not 0 <= self.fold < self.folds:

@@ -70,3 +70,85 @@ def save_png(path: str | Path, rgb_image: np.ndarray) -> Path:
     if not cv2.imwrite(str(path), cv2.cvtColor(rgb_image, cv2.COLOR_RGB2BGR)):
         raise OSError(f"could not write {path}")
     return path
+
+
+_SERIES_COLOURS = [
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (127, 127, 127),
+]
+
+
+def _curve_panel(x, series: dict, title: str, log: bool, ylim=None, size=(360, 260)):
+    """One panel: every series of ``series`` ({label: values per x}) against ``x``; the y
+    range is the data's, or ``ylim`` (lo, hi)."""
+    w, h = size
+    left, right, top, bottom = 52, 16, 22, 30
+    img = np.full((h, w, 3), 255, np.uint8)
+    x = np.asarray(x, np.float64)
+    vals = {k: np.asarray(v, np.float64) for k, v in series.items()}
+    finite = np.concatenate([v[np.isfinite(v) & ((v > 0) | (not log))] for v in vals.values()])
+    if not finite.size:
+        finite = np.array([0.0, 1.0])
+    lo, hi = (float(finite.min()), float(finite.max())) if ylim is None else ylim
+    tf = np.log10 if log else (lambda v: v)
+    if log:
+        lo, hi = max(lo, 1e-12), max(hi, 1e-12)
+    ylo, yhi = tf(lo), tf(hi)
+    if yhi - ylo < 1e-12:
+        ylo, yhi = ylo - 0.5, yhi + 0.5
+    xlo, xhi = float(x.min()), float(x.max()) if len(x) > 1 else float(x.min()) + 1
+
+    def px(xv, yv):
+        u = left + (xv - xlo) / max(xhi - xlo, 1e-12) * (w - left - right)
+        v = top + (1 - (tf(yv) - ylo) / (yhi - ylo)) * (h - top - bottom)
+        return int(round(u)), int(round(v))
+
+    black, font = (0, 0, 0), cv2.FONT_HERSHEY_SIMPLEX
+    cv2.rectangle(img, (left, top), (w - right, h - bottom), black, 1)
+    cv2.putText(img, title, (left, 15), font, 0.42, black, 1, cv2.LINE_AA)
+    for yv, ty in ((hi, top + 4), (lo, h - bottom)):
+        cv2.putText(img, f"{yv:.3g}", (2, ty), font, 0.35, black, 1, cv2.LINE_AA)
+    for xv, tx in ((xlo, left - 4), (xhi, w - right - 14)):
+        cv2.putText(img, f"{xv:g}", (tx, h - bottom + 13), font, 0.35, black, 1, cv2.LINE_AA)
+    cv2.putText(img, "round", ((w - 30) // 2, h - 4), font, 0.35, black, 1, cv2.LINE_AA)
+    for k, (label, v) in enumerate(vals.items()):
+        colour = _SERIES_COLOURS[k % len(_SERIES_COLOURS)]
+        ok = np.isfinite(v) & ((v > 0) if log else True)
+        pts = [px(a, b) for a, b in zip(x[ok], v[ok], strict=True)]
+        for a, b in zip(pts, pts[1:], strict=False):
+            cv2.line(img, a, b, colour, 2, cv2.LINE_AA)
+        for p in pts:
+            cv2.circle(img, p, 2, colour, -1, cv2.LINE_AA)
+        ty = top + 14 + 13 * k
+        cv2.putText(img, label, (left + 6, ty), font, 0.35, colour, 1, cv2.LINE_AA)
+    return img
+
+
+def curves_figure(x, panels: dict[str, dict[str, list]], log=(), ylim=None) -> np.ndarray:
+    """Per-round curves side by side: ``panels`` maps a title to {label: values per x}; titles
+    in ``log`` get a log y axis, titles in ``ylim`` ({title: (lo, hi)}) a fixed range.
+    -> (260, 360 * len(panels), 3) uint8 RGB."""
+    ylim = ylim or {}
+    return np.concatenate(
+        [_curve_panel(x, s, t, t in log, ylim.get(t)) for t, s in panels.items()], axis=1
+    )
+
+
+def learning_curve_figure(metrics: list[dict]) -> np.ndarray:
+    """A run's ``metrics.jsonl`` records -> train loss and validation accuracy per round."""
+    x = [m["epoch"] for m in metrics]
+    return curves_figure(
+        x,
+        {
+            "train loss (log)": {"train loss": [m["train_loss"] for m in metrics]},
+            "val grasp accuracy": {"val": [m["val_accuracy"] for m in metrics]},
+        },
+        log={"train loss (log)"},
+        ylim={"val grasp accuracy": (0.0, 1.0)},
+    )

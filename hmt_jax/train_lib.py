@@ -4,7 +4,8 @@ What a run writes under ``workdir`` (per fold in ``workdir/fold_k`` with cross-v
 
 * ``checkpoints/``: the latest ``keep_checkpoints`` full states (model, optimiser, step, RNG,
   data-iterator position) for resuming; ``best/``: the model with the best validation accuracy.
-* ``metrics.jsonl``: one JSON line per epoch; ``tb/``: TensorBoard event files.
+* ``metrics.jsonl``: one JSON line per epoch; ``tb/``: TensorBoard event files;
+  ``learning_curve.png``: train loss and validation accuracy per epoch, redrawn every epoch.
 * ``report.json``: the final validation result (and over folds, mean and spread).
 
 Rerunning the same command resumes from the latest checkpoint. Training is deterministic for
@@ -96,7 +97,7 @@ def init_state(config: Config, seed: int = 0, total_steps: int | None = None):
     return nnx.split((model, build_optimizer(model, config, total_steps)))
 
 
-def make_train_step(graphdef):
+def make_train_step(graphdef, loss_weighting: str = "mean"):
     """One Adam step on a batch; a non-finite loss or gradient leaves the state untouched.
 
     ``state`` is the nnx state of (model, optimiser); the step returns the new state and the
@@ -110,7 +111,7 @@ def make_train_step(graphdef):
 
         def loss_fn(model):
             pred = model(batch["image"])
-            terms = grasp_loss_terms(pred, batch["target"])
+            terms = grasp_loss_terms(pred, batch["target"], loss_weighting)
             return sum(terms.values()), terms
 
         (loss, terms), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
@@ -218,8 +219,13 @@ def _best_accuracy(workdir: Path) -> float | None:
 
 
 def _log_epoch(workdir: Path, writer, record: dict):
+    """Appends ``record`` to metrics.jsonl and TensorBoard and redraws learning_curve.png."""
+    from hmt_jax.figures import learning_curve_figure, save_png
+
     with open(workdir / "metrics.jsonl", "a") as f:
         f.write(json.dumps(record) + "\n")
+    metrics = [json.loads(x) for x in (workdir / "metrics.jsonl").read_text().splitlines() if x]
+    save_png(workdir / "learning_curve.png", learning_curve_figure(metrics))
     if writer is not None:
         for k, v in record.items():
             if isinstance(v, int | float) and k not in ("epoch", "step"):
@@ -252,7 +258,7 @@ def train_fold(config: Config, workdir: str | Path, data) -> dict:
     graphdef, state = init_state(config, config.seed, total_steps)
     state = parallel.replicate(state, mesh)
 
-    train_step = jax.jit(make_train_step(graphdef), donate_argnums=0)
+    train_step = jax.jit(make_train_step(graphdef, config.loss), donate_argnums=0)
     predict = jax.jit(make_predict_fn(graphdef))
 
     latest, best = _checkpoint_managers(workdir, config)

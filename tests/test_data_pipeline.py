@@ -3,6 +3,7 @@ mid-epoch resume from a JSON state (in-process and with worker processes), eval 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from types import SimpleNamespace
 
@@ -173,3 +174,48 @@ def test_jacquard_eval_frame(tmp_path, jacquard_samples):
         # The reference scales corners by 224/1024; we map pixel centres onto pixel centres,
         # x' = (x + 0.5) s - 0.5, which differs by 0.5 (1 - s) = 0.39 px at most.
         np.testing.assert_allclose(b["gt_points"][i, :n], ref, atol=0.4)
+
+
+def test_fresh_scenes_render_what_the_builder_stores(data_dir):
+    """SceneSource scene i is the built record i (lossless PNG and depth), so training on
+    fresh scenes changes only which scenes, not what a scene looks like."""
+    from hmt_jax.data.synthetic import CONFIGS, SceneSource
+
+    task = _task(data_dir)
+    fresh = SceneSource(CONFIGS["smoke"], start=3, count=2)
+    assert len(fresh) == 2
+    for i in range(2):
+        built, new = task.source[3 + i], fresh[i]
+        np.testing.assert_array_equal(new["rgb"], built["rgb"])
+        np.testing.assert_array_equal(new["depth"], built["depth"])
+        np.testing.assert_array_equal(new["grasps"], built["grasps"])
+        assert new["image_id"] == built["image_id"].decode()
+    with pytest.raises(IndexError):
+        fresh[2]
+
+
+def test_train_scenes_are_new_and_validation_unchanged(data_dir):
+    plain = _task(data_dir)
+    task = _task(data_dir, train_scenes=12)
+    np.testing.assert_array_equal(task.val_indices, plain.val_indices)
+    assert task.train_size == 12 and task.train_source.start == 48  # after the 48 built
+    assert "48..59" in task.split_report["train_source"]
+    b = next(task.train_iterator(num_epochs=1, seed=0))
+    assert b["image"].shape == (4, 224, 224, 4) and set(b["index"]) <= set(range(12))
+    ids = {task.train_source[int(i)]["image_id"] for i in b["index"]}
+    assert all(int(s.rsplit("_", 1)[1]) >= 48 for s in ids)
+
+
+def test_zoom_override_reaches_the_protocol(data_dir):
+    assert _task(data_dir).protocol.zoom == PROTOCOLS["synthetic_grasp"].zoom
+    task = _task(data_dir, zoom=(1.0, 1.0))
+    assert task.protocol.zoom == (1.0, 1.0)
+    # Without zoom or rotation, a train target equals the evaluation-frame drawing.
+    task.protocol = dataclasses.replace(task.protocol, rotations=(0,))
+    b = next(task.train_iterator(num_epochs=1, seed=0))
+    ev = next(dataclasses.replace(task, val_indices=b["index"][:1]).eval_batches(batch_size=1))
+    from hmt_jax.grasp.targets import training_targets
+
+    n = int(ev["gt_count"][0])
+    want = training_targets(ev["gt_points"][0][:n], n, (224, 224))
+    np.testing.assert_array_equal(b["target"][0], want)

@@ -324,3 +324,24 @@ def test_learning_rate_schedules():
     np.testing.assert_allclose(float(sched(100)), 1e-5, rtol=1e-4)  # ... to 1% at the end
     with pytest.raises(ValueError, match="--lr-schedule 'linear'"):
         Config(lr_schedule="linear")
+
+
+def test_positive_loss_run_writes_its_curve_and_a_diagnosis(data_dir, tmp_path):
+    from hmt_jax.diagnose import CAUSES, diagnose
+    from hmt_jax.train_lib import train_and_evaluate
+
+    cfg = _config(data_dir, loss="positive", zoom=(1.0, 1.0), train_scenes=8)
+    workdir = tmp_path / "run"
+    train_and_evaluate(cfg, workdir)
+    record = json.loads((workdir / "metrics.jsonl").read_text().splitlines()[-1])
+    assert {"train_cos_pos", "train_sin_pos", "train_width_pos"} <= set(record)
+    assert (workdir / "learning_curve.png").stat().st_size > 1000
+    d = diagnose(workdir, train_examples=4, figures=2)
+    assert d["val"]["count"] == 12 and d["train"]["count"] == 4
+    for split in ("val", "train"):
+        assert set(d[split]["causes"]) == set(CAUSES)
+        assert sum(d[split]["causes"].values()) == d[split]["count"]
+    assert (workdir / "diagnosis" / "diagnosis.json").exists()
+    assert (workdir / "diagnosis" / "loss_terms.png").exists()
+    fails = d["val"]["count"] - d["val"]["causes"]["success"]
+    assert len(d["figures"]) == min(2, fails)

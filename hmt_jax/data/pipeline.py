@@ -206,6 +206,8 @@ class GraspTask:
     build_summary: dict = dataclasses.field(default_factory=dict)
     # Per record, from the build: "image_id", "object_id", "groups" (see builders.GraspBuilder).
     records: dict = dataclasses.field(default_factory=dict)
+    # Where training records come from when not ``source`` (fresh synthetic scenes).
+    train_source: Any = None
 
     @property
     def train_size(self) -> int:
@@ -217,7 +219,7 @@ class GraspTask:
 
     def train_dataset(self, num_epochs: int | None = None, seed: int = 0) -> grain.IterDataset:
         return train_dataset(
-            self.source,
+            self.source if self.train_source is None else self.train_source,
             self.train_indices,
             self.protocol,
             self.modality,
@@ -275,7 +277,8 @@ def make_task(config=None, *, workdir: str | Path | None = None, **overrides) ->
 
     ``config`` is any object with the fields of ``hmt_jax.config.Config`` (dataset,
     dataset_config, data_dir, manual_dir, modality, split, folds, fold, val_fraction,
-    image_size, num_workers, batch_size, eval_batch_size, seed); ``overrides`` replace them.
+    image_size, zoom, train_scenes, num_workers, batch_size, eval_batch_size, seed);
+    ``overrides`` replace them.
     """
     fields = dict(
         dataset="synthetic_grasp",
@@ -288,6 +291,8 @@ def make_task(config=None, *, workdir: str | Path | None = None, **overrides) ->
         fold=None,
         val_fraction=0.1,
         image_size=224,
+        zoom=None,
+        train_scenes=0,
         num_workers=0,
         batch_size=8,
         eval_batch_size=8,
@@ -318,7 +323,13 @@ def make_task(config=None, *, workdir: str | Path | None = None, **overrides) ->
     report.update(
         dataset=name, config=builder.builder_config.name if builder.builder_config else None
     )
+    train_source = None
+    if cfg["train_scenes"]:
+        train_source, train = _fresh_scenes(builder, n, cfg["train_scenes"])
+        report.update(train=len(train), train_source=repr(train_source))
     protocol = transforms.PROTOCOLS[name].with_size(cfg["image_size"])
+    if cfg["zoom"] is not None:
+        protocol = dataclasses.replace(protocol, zoom=tuple(cfg["zoom"]))
     return GraspTask(
         name=name,
         source=pipeline_source(builder),
@@ -332,4 +343,19 @@ def make_task(config=None, *, workdir: str | Path | None = None, **overrides) ->
         split_report=report,
         build_summary=builders.build_summary(builder),
         records={k: list(meta[k]) for k in ("image_id", "object_id", "groups")},
+        train_source=train_source,
     )
+
+
+def _fresh_scenes(builder, built: int, count: int):
+    """-> (source, indices) of ``count`` new scenes of a synthetic builder's scene family,
+    numbered after its ``built`` records so none is a validation scene."""
+    from hmt_jax.data.synthetic import SceneSource
+
+    scenes = getattr(builder.builder_config, "scenes", None)
+    if scenes is None:
+        raise ValueError(
+            f"--train-scenes {count}: fresh scenes exist only for synthetic_grasp, "
+            f"not {builder.name}"
+        )
+    return SceneSource(scenes, start=built, count=count), np.arange(count, dtype=np.int64)

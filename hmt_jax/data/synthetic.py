@@ -342,3 +342,47 @@ class SceneGenerator:
             cv2.ellipse(blob, (int(cx), int(cy)), axes, rng.uniform(0, 180), 0, 360, 1, -1)
             holes |= blob > 0
         return np.where(holes, 0.0, z).astype(np.float32)
+
+
+class SceneSource:
+    """Scenes ``start .. start + count - 1`` of a family, rendered on access, as decoded records.
+
+    A random-access source (``len``, ``[i]``) for grain, yielding what the TFDS data source of
+    the built dataset yields for the pipeline's features: ``rgb`` (H, W, 3) uint8, ``depth``
+    (H, W) float32 metres with holes inpainted as the builder stores it, ``grasps`` (M, 4, 2)
+    float32, ``mask`` (H, W) uint8 object labels and ``image_id``. With ``start`` at the built
+    dataset's size the scenes are new, never among the built (validation) scenes: fresh
+    training scenes cost their rendering (~17 ms per scene on one core) instead of a build.
+    """
+
+    def __init__(self, config: SceneConfig, start: int, count: int):
+        if count < 1 or start < 0:
+            raise ValueError(f"SceneSource: start {start} >= 0 and count {count} >= 1 required")
+        self.config, self.start, self.count = config, start, count
+        self._gen = None
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __getitem__(self, i: int) -> dict:
+        from hmt_jax.data.raw import prepare_depth
+
+        if not 0 <= i < self.count:
+            raise IndexError(f"scene {i} of {self.count}")
+        if self._gen is None:  # built lazily: cheap to pickle into grain workers
+            self._gen = SceneGenerator(self.config)
+        index = self.start + int(i)
+        s = self._gen.scene(index)
+        depth, _ = prepare_depth(s.depth, f"scene {index}")
+        return {
+            "rgb": s.rgb,
+            "depth": depth,
+            "grasps": s.points,
+            "mask": s.labels,
+            "image_id": f"{self.config.name}_{index:05d}",
+        }
+
+    def __repr__(self) -> str:
+        return (
+            f"SceneSource({self.config.name!r}, scenes {self.start}..{self.start + self.count - 1})"
+        )

@@ -1,0 +1,316 @@
+"""Why a trained model fails: failure causes, train vs validation, angle and opening errors.
+
+    python -m hmt_jax.diagnose --workdir runs/synthetic_grasp --figures 8
+    python -m hmt_jax.diagnose --checkpoint runs/x/best --train-examples 0 --out /tmp/diag
+
+On one checkpoint (default: the run's ``best``), scores the validation split and the first
+``--train-examples`` training examples (un-augmented, as evaluation sees them) and writes
+``diagnosis.json``, ``failures_NNN.png`` (predicted maps above the target maps of failing
+validation scenes) and ``loss_terms.png`` (every loss term per round, from the run's
+``metrics.jsonl``) to ``--out`` (default ``<run>/diagnosis``). Per split:
+
+* ``causes``: each image's top-1 grasp classed by :func:`failure_cause` (success, no
+  detection, wrong location, angle off, opening off, angle and opening off, position offset),
+  and ``near_miss``: failures whose best IoU was in (0.2, 0.25];
+* ``on_object``: how often the top-1 centre lies on an object (datasets with a ``mask``);
+* ``positive_pixels``: at the target's grasp pixels, the fraction whose predicted angle is
+  within 30 degrees of the target's, the median angle error, and the median ratio of the
+  predicted to the target opening.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from hmt_jax.grasp.geometry import angle_difference, grasp_to_points, points_to_grasp
+from hmt_jax.grasp.iou import rect_iou
+
+CAUSES = (
+    "success",
+    "no detection",
+    "wrong location",
+    "angle off",
+    "opening off",
+    "angle and opening off",
+    "position offset",
+)
+
+
+def failure_cause(
+    det: np.ndarray,
+    gt_points: np.ndarray,
+    *,
+    on_object: bool | None = None,
+    threshold: float = 0.25,
+) -> str:
+    """The cause of one image's top-1 result, by counterfactual edits of the detection.
+
+    det: (5,) ``[row, col, angle, length, width]`` (NaN: none); gt_points: (M, 4, 2).
+    A failure is "wrong location" when its centre is off every object (``on_object`` False)
+    or, without a mask, farther than half the longest label from every label centre; else it
+    is "angle off" when taking some label's angle would make it succeed, "opening off" when
+    taking some label's opening (and the evaluator's jaw, half of it) would, "angle and
+    opening off" when only both would, and "position offset" otherwise (the rectangle has the
+    label's shape but sits too far from it)."""
+    if np.isnan(det[0]):
+        return "no detection"
+    gt = np.asarray(gt_points, np.float64)
+    centre, angle, length, width = points_to_grasp(gt, integer_center=False)  # (M, 2), (M,)...
+    row = np.asarray(det, np.float64)
+
+    def success(angles, lengths, widths):
+        pts = grasp_to_points(np.broadcast_to(row[:2], centre.shape), angles, lengths, widths)
+        return bool(np.any(rect_iou(pts, gt) > threshold))
+
+    m = len(gt)
+    own = (np.full(m, row[2]), np.full(m, row[3]), np.full(m, row[4]))
+    if success(*own):
+        return "success"
+    far = np.min(np.hypot(*(centre - row[:2]).T)) > 0.5 * np.max(length)
+    if on_object is False or (on_object is None and far):
+        return "wrong location"
+    if success(angle, own[1], own[2]):
+        return "angle off"
+    if success(own[0], length, length / 2):
+        return "opening off"
+    if success(angle, length, length / 2):
+        return "angle and opening off"
+    return "position offset"
+
+
+def positive_pixel_errors(
+    angle: np.ndarray, width: np.ndarray, target: np.ndarray, width_scale: float = 150.0
+) -> dict:
+    """angle, width (N, H, W) post-processed maps (rad, px); target (N, H, W, 4) training
+    targets -> angle and opening errors over the target's grasp pixels."""
+    pos = target[..., 0] > 0.5
+    if not pos.any():
+        return {"pixels": 0}
+    t_angle = 0.5 * np.arctan2(target[..., 2], target[..., 1])
+    err = np.abs(angle_difference(angle[pos], t_angle[pos]))
+    t_open = target[..., 3][pos] * width_scale
+    ratio = width[pos] / np.maximum(t_open, 1e-6)
+    return {
+        "pixels": int(pos.sum()),
+        "angle_within_30deg": float(np.mean(err <= np.pi / 6)),
+        "angle_error_median_deg": float(np.degrees(np.median(err))),
+        "opening_ratio_median": float(np.median(ratio)),
+    }
+
+
+def _target_figure(rgb, target, width_scale=150.0) -> np.ndarray:
+    """The target maps in :func:`grasp_figure`'s layout (quality, angle, width)."""
+    from hmt_jax.figures import grasp_figure
+
+    angle = 0.5 * np.arctan2(target[..., 2], target[..., 1])
+    angle = np.where(target[..., 0] > 0.5, angle, np.nan)
+    return grasp_figure(
+        rgb,
+        target[..., 0],
+        angle,
+        target[..., 3] * width_scale,
+        np.zeros((0, 4, 2)),
+        None,
+        title="targets",
+    )
+
+
+def _masks_for(task, indices, source=None) -> dict[int, np.ndarray] | None:
+    """Object label maps of ``indices`` in the evaluation frame, or None without masks."""
+    from hmt_jax.data import transforms
+
+    source = task.source if source is None else source
+    out = {}
+    for i in indices:
+        ex = source[int(i)]
+        if "mask" not in ex:
+            return None
+        mask = ex["mask"]
+        if isinstance(mask, bytes):
+            mask = cv2.imdecode(np.frombuffer(mask, np.uint8), cv2.IMREAD_UNCHANGED)
+        mask = np.asarray(mask).reshape(mask.shape[:2])
+        pts = np.asarray(ex["grasps"], np.float64)
+        a = transforms.protocol_affine(task.protocol, mask.shape, pts)
+        s = task.protocol.size
+        out[int(i)] = cv2.warpAffine(
+            mask, a, (s, s), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_REFLECT
+        )
+    return out
+
+
+def diagnose_split(fwd, task, *, figures: int = 0, out_dir: Path | None = None, name="val"):
+    """Scores ``task``'s validation split with ``fwd`` (image batch -> (B, H, W, 4)) and
+    classifies every result; -> (summary dict, figure paths)."""
+    from hmt_jax.evaluation import maps_from_prediction, score_predictions
+    from hmt_jax.figures import grasp_figure, save_png
+    from hmt_jax.grasp.match import detection_points
+    from hmt_jax.grasp.targets import training_targets
+
+    causes = dict.fromkeys(CAUSES, 0)
+    near_miss, on_object, with_mask, count = 0, 0, 0, 0
+    angles, widths, targets, paths = [], [], [], []
+    for batch in task.eval_batches():
+        pred = np.asarray(fwd(batch["image"]))
+        valid = np.asarray(batch["valid"])
+        success, max_iou, det = score_predictions(
+            pred, batch["gt_points"], batch["gt_count"], num_grasps=1
+        )
+        q, angle, width = maps_from_prediction(pred)
+        masks = _masks_for(task, batch["index"][valid])
+        for i in np.flatnonzero(valid):
+            n = int(batch["gt_count"][i])
+            gt = batch["gt_points"][i][:n]
+            target = training_targets(gt, n, pred.shape[1:3])
+            angles.append(angle[i])
+            widths.append(width[i])
+            targets.append(target)
+            d = det[i, 0]
+            on = None
+            if masks is not None and not np.isnan(d[0]):
+                mask = masks[int(batch["index"][i])]
+                r, c = (int(np.clip(v, 0, s - 1)) for v, s in zip(d[:2], mask.shape, strict=True))
+                on = bool(mask[r, c] > 0)
+                on_object += on
+                with_mask += 1
+            cause = "success" if success[i] else failure_cause(d, gt, on_object=on)
+            causes[cause] += 1
+            near_miss += (not success[i]) and 0.2 < max_iou[i, 0] <= 0.25
+            count += 1
+            if cause != "success" and out_dir is not None and len(paths) < figures:
+                pts = detection_points(d[None]) if not np.isnan(d[0]) else np.zeros((0, 4, 2))
+                top = grasp_figure(
+                    batch["rgb"][i],
+                    q[i],
+                    angle[i],
+                    width[i],
+                    pts,
+                    gt,
+                    title=f"#{int(batch['index'][i])} {cause}",
+                )
+                panel = np.concatenate([top, _target_figure(batch["rgb"][i], target)], axis=0)
+                path = out_dir / f"failures_{name}_{len(paths):03d}.png"
+                paths.append(str(save_png(path, panel)))
+    summary = {
+        "count": count,
+        "accuracy": causes["success"] / max(count, 1),
+        "causes": causes,
+        "near_miss": int(near_miss),
+        "on_object": on_object / with_mask if with_mask else None,
+        "positive_pixels": positive_pixel_errors(
+            np.stack(angles), np.stack(widths), np.stack(targets)
+        ),
+    }
+    return summary, paths
+
+
+def loss_terms_figure(metrics: list[dict]) -> np.ndarray:
+    """Every ``train_*`` loss term and the validation accuracy per round -> RGB curve panel."""
+    from hmt_jax.figures import curves_figure
+
+    keys = [k for k in metrics[0] if k.startswith("train_") and k != "train_loss"]
+    series = {k[6:]: [m[k] for m in metrics] for k in keys}
+    return curves_figure(
+        [m["epoch"] for m in metrics],
+        {"loss terms (log)": series, "val accuracy": {"val": [m["val_accuracy"] for m in metrics]}},
+        log={"loss terms (log)"},
+        ylim={"val accuracy": (0.0, 1.0)},
+    )
+
+
+def diagnose(
+    path: str | Path,
+    *,
+    train_examples: int = 200,
+    figures: int = 8,
+    out_dir: str | Path | None = None,
+) -> dict:
+    """Diagnoses the best checkpoint of run folder (or checkpoint) ``path``; see the module
+    docstring. -> the dict written to ``diagnosis.json``."""
+    from flax import nnx
+
+    from hmt_jax.data import make_task
+    from hmt_jax.evaluate_lib import load_model
+    from hmt_jax.figures import save_png
+
+    path = Path(path)
+    run = path if (path / "config.json").exists() else path.parent
+    ckpt = path / "best" if (path / "best").is_dir() else path
+    out_dir = Path(out_dir) if out_dir else run / "diagnosis"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model, config = load_model(ckpt)
+    task = make_task(config, workdir=run)
+    jit_fwd = nnx.jit(lambda m, x: m(x))
+
+    def fwd(x):
+        return jit_fwd(model, x)
+
+    report = {"checkpoint": str(ckpt), "config": config.to_dict()}
+    report["val"], val_figs = diagnose_split(fwd, task, figures=figures, out_dir=out_dir)
+    if train_examples:
+        source = task.source if task.train_source is None else task.train_source
+        train_task = dataclasses.replace(
+            task, source=source, val_indices=task.train_indices[:train_examples]
+        )
+        report["train"], _ = diagnose_split(fwd, train_task, name="train")
+    report["figures"] = val_figs
+    metrics_path = run / "metrics.jsonl"
+    if metrics_path.exists():
+        metrics = [json.loads(x) for x in metrics_path.read_text().splitlines() if x]
+        if metrics:
+            report["loss_terms_figure"] = str(
+                save_png(out_dir / "loss_terms.png", loss_terms_figure(metrics))
+            )
+    (out_dir / "diagnosis.json").write_text(json.dumps(report, indent=2))
+    return report
+
+
+def _print(report: dict) -> None:
+    for split in ("val", "train"):
+        if split not in report:
+            continue
+        r = report[split]
+        causes = ", ".join(f"{k} {v}" for k, v in r["causes"].items() if v)
+        print(
+            f"{split}: {100 * r['accuracy']:.1f}% of {r['count']} ({causes}); "
+            f"near misses {r['near_miss']}"
+        )
+        if r["on_object"] is not None:
+            print(f"  top-1 centre on an object: {100 * r['on_object']:.1f}%")
+        p = r["positive_pixels"]
+        if p.get("pixels"):
+            print(
+                f"  at grasp pixels: angle within 30 deg {100 * p['angle_within_30deg']:.1f}%, "
+                f"median angle error {p['angle_error_median_deg']:.1f} deg, "
+                f"opening predicted/labelled {p['opening_ratio_median']:.2f}"
+            )
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--workdir", help="a run folder written by train.py")
+    src.add_argument("--checkpoint", help="one checkpoint folder (e.g. RUN/best)")
+    p.add_argument("--train-examples", type=int, default=200, help="0: validation only")
+    p.add_argument("--figures", type=int, default=8, help="PNGs of failing validation scenes")
+    p.add_argument("--out", help="output folder (default: <run>/diagnosis)")
+    args = p.parse_args(argv)
+    report = diagnose(
+        args.workdir or args.checkpoint,
+        train_examples=args.train_examples,
+        figures=args.figures,
+        out_dir=args.out,
+    )
+    _print(report)
+    print(f"report: {Path(report['figures'][0]).parent if report['figures'] else args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

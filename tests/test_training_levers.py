@@ -1,0 +1,129 @@
+"""The training levers of the embedded default: the positive-pixel loss, the zoom and fresh-scene
+options, their validation, and the diagnosis that explains a model's failures."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hmt_jax.config import Config
+from hmt_jax.diagnose import CAUSES, failure_cause, positive_pixel_errors
+from hmt_jax.figures import curves_figure, learning_curve_figure
+from hmt_jax.grasp.geometry import grasp_to_points
+from hmt_jax.models.loss import grasp_loss, grasp_loss_terms
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _smooth_l1(d):
+    d = np.abs(d.astype(np.float64))
+    return np.where(d < 1.0, 0.5 * d * d, d - 0.5)
+
+
+def test_positive_weighting_adds_grasp_pixel_means():
+    rng = np.random.default_rng(0)
+    pred = rng.normal(0, 1.5, (2, 8, 8, 4)).astype(np.float32)
+    target = rng.uniform(-1, 1, (2, 8, 8, 4)).astype(np.float32)
+    pos = rng.random((2, 8, 8)) < 0.1
+    target[..., 0] = pos
+    mean = grasp_loss_terms(jnp.asarray(pred), jnp.asarray(target))
+    terms = grasp_loss_terms(jnp.asarray(pred), jnp.asarray(target), "positive")
+    assert list(terms) == ["pos", "cos", "sin", "width", "cos_pos", "sin_pos", "width_pos"]
+    for name in mean:  # the four plain terms are unchanged
+        np.testing.assert_allclose(float(terms[name]), float(mean[name]), rtol=1e-6)
+    for i, name in ((1, "cos"), (2, "sin"), (3, "width")):
+        want = _smooth_l1(pred[..., i] - target[..., i])[pos].mean()
+        np.testing.assert_allclose(float(terms[f"{name}_pos"]), want, rtol=1e-5)
+    total = float(grasp_loss(jnp.asarray(pred), jnp.asarray(target), "positive"))
+    np.testing.assert_allclose(total, sum(float(v) for v in terms.values()), rtol=1e-6)
+
+
+def test_positive_weighting_without_grasp_pixels_is_the_plain_loss():
+    pred = jnp.ones((1, 4, 4, 4))
+    target = jnp.zeros((1, 4, 4, 4))
+    terms = grasp_loss_terms(pred, target, "positive")
+    assert all(float(terms[f"{n}_pos"]) == 0.0 for n in ("cos", "sin", "width"))
+    with pytest.raises(ValueError, match="loss weighting 'focal'"):
+        grasp_loss_terms(pred, target, "focal")
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        (dict(loss="focal"), "--loss 'focal'"),
+        (dict(zoom=(0.0, 1.0)), "--zoom"),
+        (dict(zoom=(1.0, 0.5)), "--zoom"),
+        (dict(zoom=(0.5, 1.5)), "--zoom"),
+        (dict(train_scenes=-1), "--train-scenes -1"),
+        (dict(dataset="cornell", train_scenes=10), "only for synthetic_grasp"),
+    ],
+)
+def test_config_rejects_bad_lever_values(changes, message):
+    with pytest.raises(ValueError, match=message):
+        Config(**changes)
+
+
+def test_zoom_is_stored_as_a_float_pair():
+    assert Config(zoom=[1, 1]).zoom == (1.0, 1.0)
+
+
+def _rect(row, col, angle, length, width):
+    return grasp_to_points(np.array([row, col], float), angle, length, width)
+
+
+def test_failure_causes_by_counterfactual_edits():
+    gt = np.stack([_rect(50, 50, 0.0, 40, 20)])  # (1, 4, 2)
+    det = np.array([50.0, 50.0, 0.0, 40.0, 20.0])
+    assert failure_cause(det, gt) == "success"
+    assert failure_cause(det + [0, 0, np.pi / 2, 0, 0], gt) == "angle off"
+    assert failure_cause(det * [1, 1, 1, 4, 4], gt) == "opening off"
+    both = np.array([50.0, 50.0, np.pi / 2, 160.0, 80.0])
+    assert failure_cause(both, gt) == "angle and opening off"
+    assert failure_cause(det + [0, 60, 0, 0, 0], gt) == "wrong location"
+    assert failure_cause(det + [15, 0, 0, 0, 0], gt, on_object=False) == "wrong location"
+    assert failure_cause(det + [15, 0, 0, 0, 0], gt) == "position offset"
+    assert failure_cause(np.full(5, np.nan), gt) == "no detection"
+    assert set(CAUSES) >= {"success", "no detection", "position offset"}
+
+
+def test_positive_pixel_errors():
+    target = np.zeros((1, 4, 4, 4), np.float32)
+    target[0, :2, :, 0] = 1.0  # 8 grasp pixels at angle 0, opening 60 px
+    target[0, :2, :, 1] = 1.0
+    target[0, :2, :, 3] = 60.0 / 150.0
+    angle = np.zeros((1, 4, 4), np.float32)
+    angle[0, 0, :] = np.radians(45)  # half of them 45 degrees off
+    width = np.full((1, 4, 4), 90.0, np.float32)
+    e = positive_pixel_errors(angle, width, target)
+    assert e["pixels"] == 8 and e["angle_within_30deg"] == 0.5
+    np.testing.assert_allclose(e["opening_ratio_median"], 1.5, rtol=1e-6)
+    assert positive_pixel_errors(angle, width, np.zeros_like(target)) == {"pixels": 0}
+
+
+def test_curve_figures():
+    metrics = [
+        {"epoch": e, "train_loss": 1.0 / e, "val_accuracy": 0.1 * e, "train_pos": 0.5 / e}
+        for e in range(1, 5)
+    ]
+    img = learning_curve_figure(metrics)
+    assert img.shape == (260, 720, 3) and img.dtype == np.uint8
+    assert (img != 255).any(axis=-1).mean() > 0.02  # something was drawn
+    one = curves_figure([1], {"a": {"x": [0.5]}})  # a single round still draws
+    assert one.shape == (260, 360, 3)
+
+
+def test_every_lever_is_a_valid_config():
+    spec = importlib.util.spec_from_file_location(
+        "train_levers", REPO / "benchmarks" / "train_levers.py"
+    )
+    levers = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(levers)
+    for name in levers.LEVERS:
+        cfg = levers.lever_config(name, 1)
+        assert cfg.seed == 1 and cfg.dataset == "synthetic_grasp"
+    with pytest.raises(ValueError, match="--levers 'nope'"):
+        levers.lever_config("nope", 0)
