@@ -120,6 +120,37 @@ def evaluate_batches(
     )
 
 
+def gather_results(result: EvalResult, shard: tuple[int, int]) -> EvalResult:
+    """Every process's :class:`EvalResult` of its validation shard -> the whole split's.
+
+    ``shard = (k, n)``: this process scored validation examples k, k + n, ... (as
+    ``GraspTask.eval_batches(shard=...)`` yields them); the result is in the split's order,
+    as one process scoring everything gives it. Every process must call this (a collective);
+    with one process it returns ``result`` unchanged."""
+    k, n = shard
+    if n == 1:
+        return result
+    from jax.experimental import multihost_utils
+
+    counts = np.asarray(multihost_utils.process_allgather(np.array([result.count]))).reshape(n)
+    longest = int(counts.max())
+
+    def gather(a):
+        a = np.asarray(a)
+        padded = np.zeros((longest, *a.shape[1:]), a.dtype)
+        padded[: len(a)] = a
+        return np.asarray(multihost_utils.process_allgather(padded))  # (n, longest, ...)
+
+    total = int(counts.sum())
+    pos = np.arange(total)
+    proc, slot = pos % n, pos // n  # split example i was scored by process i % n
+    fields = {
+        name: gather(getattr(result, name))[proc, slot]
+        for name in ("success", "max_iou", "grasps", "index")
+    }
+    return EvalResult(**fields, latency_ms=result.latency_ms)
+
+
 def aggregate_folds(fold_summaries: list[dict]) -> dict:
     """Mean and spread of per-fold accuracy, and the pooled accuracy over all images."""
     accs = np.array([f["accuracy"] for f in fold_summaries], np.float64)

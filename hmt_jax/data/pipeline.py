@@ -149,20 +149,35 @@ def train_dataset(
     seed: int = 0,
     num_workers: int = 0,
     num_threads: int | None = None,
+    shard: tuple[int, int] = (0, 1),
 ) -> grain.IterDataset:
     """Shuffled (every epoch), augmented, batched train stream; ``num_epochs=None``: endless.
 
     ``num_workers > 0`` runs the decoding and augmentation in that many processes
     (``mp_prefetch``); its iterator state then records each worker's position.
+
+    ``shard = (k, n)``: this is process k of n of a multi-process run, and ``batch_size`` is
+    the global batch. Every process shuffles and augments the same global stream (same seed)
+    and keeps its k-th block of ``batch_size / n`` examples of each global batch, so the
+    processes read disjoint examples and their blocks, concatenated in process order (as
+    ``jax.make_array_from_process_local_data`` does), are exactly the one-process batch.
     """
+    k, n = shard
+    if not 0 <= k < n or batch_size % n:
+        raise ValueError(
+            f"shard {shard}: process {k} of {n} must split the global batch of {batch_size} "
+            "evenly; choose --batch-size as a multiple of the process count"
+        )
     ds = (
         grain.MapDataset.source(IndexedSource(source, indices))
         .seed(seed)
         .shuffle()
         .repeat(num_epochs)
         .random_map(TrainTransform(protocol, modality))
-        .batch(batch_size, drop_remainder=True)
+        .batch(batch_size // n, drop_remainder=True)
     )
+    if n > 1:
+        ds = ds[k::n]
     # Elements are whole batches here, so a small buffer already keeps every thread busy.
     it = ds.to_iter_dataset(_read_options(num_threads, buffer=4))
     if num_workers > 0:
@@ -217,7 +232,10 @@ class GraspTask:
     def val_size(self) -> int:
         return len(self.val_indices)
 
-    def train_dataset(self, num_epochs: int | None = None, seed: int = 0) -> grain.IterDataset:
+    def train_dataset(
+        self, num_epochs: int | None = None, seed: int = 0, shard: tuple[int, int] | None = None
+    ) -> grain.IterDataset:
+        """This process's part of the train stream (``shard`` default: the JAX process's)."""
         return train_dataset(
             self.source if self.train_source is None else self.train_source,
             self.train_indices,
@@ -228,19 +246,30 @@ class GraspTask:
             seed=seed,
             num_workers=self.num_workers,
             num_threads=self.num_threads,
+            shard=process_shard() if shard is None else shard,
         )
 
-    def train_iterator(self, num_epochs: int | None = None, seed: int = 0):
+    def train_iterator(
+        self, num_epochs: int | None = None, seed: int = 0, shard: tuple[int, int] | None = None
+    ):
         """A checkpointable iterator over train batches (``get_state`` / ``set_state``)."""
-        return iter(self.train_dataset(num_epochs, seed))
+        return iter(self.train_dataset(num_epochs, seed, shard))
 
-    def eval_batches(self, pad_to_multiple: int = 1, batch_size: int | None = None):
-        """Yields eval batches of the validation split; the last one padded (``valid``)."""
+    def eval_batches(
+        self,
+        pad_to_multiple: int = 1,
+        batch_size: int | None = None,
+        shard: tuple[int, int] = (0, 1),
+    ):
+        """Yields eval batches of the validation split; the last one padded (``valid``).
+
+        ``shard = (k, n)``: only validation examples k, k + n, ... (process k of n)."""
         bs = batch_size or self.eval_batch_size
         bs = -(-bs // pad_to_multiple) * pad_to_multiple
+        k, n = shard
         ds = eval_dataset(
             self.source,
-            self.val_indices,
+            self.val_indices[k::n],
             self.protocol,
             self.modality,
             bs,
@@ -345,6 +374,13 @@ def make_task(config=None, *, workdir: str | Path | None = None, **overrides) ->
         records={k: list(meta[k]) for k in ("image_id", "object_id", "groups")},
         train_source=train_source,
     )
+
+
+def process_shard() -> tuple[int, int]:
+    """(this JAX process's index, the process count): the shard a process reads."""
+    import jax
+
+    return jax.process_index(), jax.process_count()
 
 
 def _fresh_scenes(builder, built: int, count: int):
