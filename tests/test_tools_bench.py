@@ -145,7 +145,8 @@ def test_bad_arguments():
 
 
 def test_load_script(tmp_path, monkeypatch):
-    monkeypatch.delitem(sys.modules, "sibling_bench_xyz", raising=False)  # undone afterwards
+    # recorded as absent, so the module load_script registers is removed afterwards
+    monkeypatch.setitem(sys.modules, "sibling_bench_xyz", None)
     script = tmp_path / "sibling_bench_xyz.py"
     script.write_text("import dataclasses\n@dataclasses.dataclass\nclass P:\n    x: int = 3\n")
     mod = bench.load_script(script)
