@@ -31,9 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -47,7 +45,8 @@ from hmt_jax.models.grconvnet import build_baseline
 from hmt_jax.models.hmt import HMT, HMTConfig
 from hmt_jax.models.loss import grasp_loss
 from hmt_jax.models.summary import count_params, summarize
-from hmt_jax.tools.machine import cpu_model  # noqa: E402
+from hmt_jax.tools.bench import load_script, time_calls
+from hmt_jax.tools.machine import cpu_model
 
 MODELS = ("hmt_paper", "hmt_small", "hmt_tiny", "grconvnet", "ggcnn2", "torch_grconvnet")
 NAMES = {
@@ -63,21 +62,22 @@ NAMES = {
 def timed(
     fn, min_time: float, min_repeats: int, max_repeats: int, extra_warmup: bool = True
 ) -> tuple[float, float]:
-    """(first call incl. compile, median of the timed calls), seconds; ``fn`` blocks."""
-    t = time.perf_counter()
-    fn()
-    first = time.perf_counter() - t
-    if extra_warmup:  # the first call after a compile can still pay for allocation
-        fn()
-    times: list[float] = []
-    start = time.perf_counter()
-    while len(times) < max_repeats and (
-        len(times) < min_repeats or time.perf_counter() - start < min_time
-    ):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return first, statistics.median(times)
+    """(first call incl. compile, median of the timed calls), seconds: at least
+    ``min_repeats`` timed calls, more while under ``min_time`` s, at most ``max_repeats``."""
+    t = time_calls(
+        fn,
+        repeats=min_repeats,
+        max_repeats=max_repeats,
+        min_time=min_time,
+        # the first call after a compile can still pay for allocation
+        warmup=1 if extra_warmup else 0,
+    )
+    return t.first, t.median
+
+
+def _torch_grconvnet():
+    """benchmarks/torch_grconvnet.py (it imports torch, so only when asked for)."""
+    return load_script(Path(__file__).with_name("torch_grconvnet.py"))
 
 
 # --------------------------------------------------------------------------- JAX
@@ -149,9 +149,7 @@ def bench_torch(*, in_channels: int, size: int, batches, timing) -> dict:
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import torch_grconvnet as tg
-
+    tg = _torch_grconvnet()
     check = tg.check_same_function(size=64, in_channels=in_channels)
     torch.manual_seed(0)
     model = tg.GRConvNet(in_channels).eval()
@@ -205,11 +203,9 @@ def bench_grconvnet_layers(*, in_channels: int, size: int, batch: int) -> list[d
     """
     import torch
 
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import torch_grconvnet as tg
-
     from hmt_jax.models.grconvnet import GRConvNet
 
+    tg = _torch_grconvnet()
     jm, tm = GRConvNet(in_channels, rngs=nnx.Rngs(0)), tg.GRConvNet(in_channels)
     q = size // 4  # after the two stride-2 convs; each transposed conv: (n-1)s - 2p + k + op
     layers = [

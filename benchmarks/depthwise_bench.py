@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import time
 from pathlib import Path
 
 import jax
@@ -27,19 +25,15 @@ import numpy as np
 
 from hmt_jax.models.hmt import HMTConfig
 from hmt_jax.models.vmamba import depthwise_conv, depthwise_conv_reference
+from hmt_jax.tools.bench import time_calls
 from hmt_jax.tools.machine import cpu_model
 
 IMPLS = {"grouped_conv": depthwise_conv_reference, "shift_add": depthwise_conv}
 
 
 def _median_ms(fn, repeats: int) -> float:
-    jax.block_until_ready(fn())
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(times)
+    """Median ms of ``repeats`` calls after a first (compiling) one."""
+    return 1e3 * time_calls(fn, repeats=repeats).median
 
 
 def stage_shapes(preset: str, batch: int) -> list[tuple[int, int, int, int]]:

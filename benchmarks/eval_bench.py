@@ -31,8 +31,6 @@ quiet machine would take. ``--noise`` uses white-noise maps (an untrained networ
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +41,8 @@ from hmt_jax.grasp.geometry import grasp_to_points, rect_angle
 from hmt_jax.grasp.iou import rect_iou
 from hmt_jax.grasp.match import detection_points, match_grasps
 from hmt_jax.grasp.postprocess import detect_grasps, post_process
-from hmt_jax.tools.machine import cpu_model  # noqa: E402
+from hmt_jax.tools.bench import time_calls
+from hmt_jax.tools.machine import cpu_model
 
 CHUNK = 32  # maps per evaluation batch
 
@@ -157,25 +156,15 @@ def compare_modes(fixtures=FIXTURES):
 
 
 def timed(fn, repeats):
-    fn()  # warm-up
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+    """Median wall seconds of ``repeats`` calls after a warm-up call (numpy: no blocking)."""
+    return time_calls(fn, repeats=repeats, block=False).median
 
 
 def timed_cpu(fn, repeats):
-    """-> (median wall s, median process CPU s) after a warm-up."""
-    fn()
-    wall, cpu = [], []
-    for _ in range(repeats):
-        t, c = time.perf_counter(), time.process_time()
-        fn()
-        wall.append(time.perf_counter() - t)
-        cpu.append(time.process_time() - c)
-    return statistics.median(wall), statistics.median(cpu)
+    """-> (median wall s, median process CPU s) after a warm-up call. The XLA path returns
+    numpy arrays, so every call has finished when it returns."""
+    t = time_calls(fn, repeats=repeats, block=False)
+    return t.median, t.cpu_median
 
 
 def make_maps(n: int, seed: int, size: int = 224, noise: bool = False) -> np.ndarray:

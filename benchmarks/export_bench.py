@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import tempfile
 import time
@@ -26,6 +25,7 @@ from flax import nnx
 
 from hmt_jax.config import Config
 from hmt_jax.export import export_model, load_exported
+from hmt_jax.tools.bench import time_interleaved
 from hmt_jax.tools.machine import cpu_model
 from hmt_jax.train_lib import build_model
 
@@ -51,12 +51,13 @@ def main(argv=None) -> int:
             call = load_exported(path)[0]
             for _ in range(args.warmup):
                 out = call(x)
-            runs[impl] = {"call": call, "export_s": time.perf_counter() - t0, "out": out, "t": []}
-    for _ in range(args.repeats):
-        for r in runs.values():
-            t0 = time.perf_counter()
-            r["call"](x)  # numpy out: the call has finished
-            r["t"].append(time.perf_counter() - t0)
+            runs[impl] = {"call": call, "export_s": time.perf_counter() - t0, "out": out}
+    # numpy out: every call has finished when it returns
+    timings = time_interleaved(
+        [lambda c=r["call"]: c(x) for r in runs.values()], repeats=args.repeats, block=False
+    )
+    for r, t in zip(runs.values(), timings, strict=True):
+        r["t"] = t
 
     first = next(iter(runs.values()))["out"]
     print(f"machine: {cpu_model()}; preset {args.preset}, batch 1, {args.repeats} alternating runs")
@@ -70,8 +71,8 @@ def main(argv=None) -> int:
         )
         row = {
             "scan_impl": impl,
-            "median_ms": statistics.median(r["t"]) * 1e3,
-            "min_ms": min(r["t"]) * 1e3,
+            "median_ms": r["t"].median * 1e3,
+            "min_ms": r["t"].min * 1e3,
             "export_and_load_s": r["export_s"],
             "max_map_diff": diff,
         }

@@ -1,7 +1,7 @@
 """Input-pipeline throughput (training examples per second at 224 px) against the model's
 training-step rate, so that loading never starves training.
 
-    python benchmarks/input_bench.py --data-dir /tmp/hmt_bench_tfds
+    python benchmarks/input_bench.py --workers 2 --presets small --time-build light
 
 Rows:
 - built datasets read through TFDS + grain exactly as training does (decode, protocol
@@ -27,13 +27,14 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from hmt_jax.data import make_task, train_dataset
+from hmt_jax.data.transforms import PROTOCOLS
+from hmt_jax.grasp.geometry import grasp_to_points
+from hmt_jax.tools.bench import time_calls
+from hmt_jax.tools.machine import cpu_model
 
-from hmt_jax.data import make_task, train_dataset  # noqa: E402
-from hmt_jax.data.transforms import PROTOCOLS  # noqa: E402
-from hmt_jax.grasp.geometry import grasp_to_points  # noqa: E402
-from hmt_jax.tools.machine import cpu_model  # noqa: E402
+# the checkout: its data/ holds the Cornell and OCID-Grasp dummy data, ../shared the samples
+REPO = Path(__file__).resolve().parents[1]
 
 
 def time_stream(make_iter, batch_size: int, batches: int, repeats: int) -> float:
@@ -164,27 +165,14 @@ def build_time(config: str) -> tuple[float, float]:
 
 
 def model_rows(args) -> list[tuple[str, float]]:
-    try:
-        import jax
-        import jax.numpy as jnp
-        import optax
-        from flax import nnx
+    """(preset, training images/s) of the HMT train step (grasp loss, Adam) per preset."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+    from flax import nnx
 
-        from hmt_jax.models.hmt import HMT, HMTConfig
-    except ImportError as e:  # the model is another issue's; say so instead of failing
-        print(f"  model not available ({e}); no training-step rate")
-        return []
-    try:
-        from hmt_jax.models.loss import grasp_loss
-    except ImportError:
-        grasp_loss = None
-
-    def loss_fn(pred, target):
-        if grasp_loss is not None:
-            return grasp_loss(pred, target)
-        # GR-ConvNet's loss: smooth L1 summed over the four maps (same cost class).
-        d = jnp.abs(pred - target)
-        return jnp.sum(jnp.mean(jnp.where(d < 1, 0.5 * d * d, d - 0.5), axis=(0, 1, 2)))
+    from hmt_jax.models.hmt import HMT, HMTConfig
+    from hmt_jax.models.loss import grasp_loss
 
     out = []
     for preset in args.presets:
@@ -195,7 +183,7 @@ def model_rows(args) -> list[tuple[str, float]]:
         @nnx.jit
         def step(model, opt, x, y):
             def f(m):
-                return loss_fn(m(x), y)
+                return grasp_loss(m(x), y)
 
             loss, grads = nnx.value_and_grad(f)(model)
             opt.update(model, grads)
@@ -205,19 +193,12 @@ def model_rows(args) -> list[tuple[str, float]]:
         x = jnp.asarray(rng.standard_normal((args.batch_size, 224, 224, 4), np.float32))
         y = jnp.asarray(rng.uniform(0, 1, (args.batch_size, 224, 224, 4)).astype(np.float32))
         model.train()
-        t0 = time.perf_counter()
-        jax.block_until_ready(step(model, opt, x, y))
-        compile_s = time.perf_counter() - t0
-        times = []
-        for _ in range(args.model_steps):
-            t0 = time.perf_counter()
-            jax.block_until_ready(step(model, opt, x, y))
-            times.append(time.perf_counter() - t0)
-        rate = args.batch_size / statistics.median(times)
+        t = time_calls(lambda m=model, o=opt, x=x, y=y: step(m, o, x, y), repeats=args.model_steps)
+        rate = args.batch_size / t.median
         out.append((preset, rate))
         print(
-            f"  HMT {preset:6s} train step: {statistics.median(times) * 1e3:8.1f} ms "
-            f"({rate:.2f} img/s, first call incl. compile {compile_s:.0f} s, "
+            f"  HMT {preset:6s} train step: {t.median * 1e3:8.1f} ms "
+            f"({rate:.2f} img/s, first call incl. compile {t.first:.0f} s, "
             f"{jax.default_backend()})",
             flush=True,
         )
@@ -228,7 +209,12 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--data-dir", type=Path, default=Path("/tmp/hmt_bench_tfds"))
+    p.add_argument(
+        "--data-dir",
+        type=Path,
+        default=Path("runs/bench_tfds"),
+        help="where the built datasets live (synthetic_grasp is built there if missing)",
+    )
     p.add_argument(
         "--jacquard-samples",
         type=Path,
@@ -249,7 +235,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     args.datasets = args.datasets.split(",")
     args.presets = [s for s in args.presets.split(",") if s]
-    print(f"machine: {cpu_model()}, {os.cpu_count()} CPUs (shared with other jobs)")
+    print(f"machine: {cpu_model()}, {os.cpu_count()} CPUs")
     print(
         f"batch {args.batch_size}, {args.batches} batches x {args.repeats} repeats, in-process "
         "grain pipeline (4 reader threads)"

@@ -25,9 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -40,20 +38,8 @@ from hmt_jax.models import HMT, HMTConfig, grasp_loss
 from hmt_jax.models.summary import count_params
 from hmt_jax.ops import IMPLS, auto_impl
 from hmt_jax.ops.scan_native import native_available
-from hmt_jax.tools.machine import cpu_model  # noqa: E402
-
-
-def _median_seconds(fn, repeats: int) -> tuple[float, float]:
-    """(first call incl. compile, median of ``repeats`` further calls), seconds."""
-    t = time.perf_counter()
-    jax.block_until_ready(fn())
-    first = time.perf_counter() - t
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t)
-    return first, statistics.median(times)
+from hmt_jax.tools.bench import load_script, time_calls
+from hmt_jax.tools.machine import cpu_model
 
 
 def bench_one(
@@ -81,8 +67,8 @@ def bench_one(
     x1 = jax.random.normal(key, (1, *config.input_shape), jnp.float32)
     model.eval()
     forward = nnx.jit(lambda m, x: m(x))
-    first, med = _median_seconds(lambda: forward(model, x1), repeats)
-    result.update(forward_compile_s=first - med, forward_ms=1e3 * med)
+    t = time_calls(lambda: forward(model, x1), repeats=repeats)
+    result.update(forward_compile_s=t.first - t.median, forward_ms=1e3 * t.median)
     if not train:
         return result
 
@@ -98,11 +84,11 @@ def bench_one(
         optimizer.update(model, grads)
         return loss
 
-    first, med = _median_seconds(lambda: train_step(model, optimizer, xb, target), train_repeats)
+    t = time_calls(lambda: train_step(model, optimizer, xb, target), repeats=train_repeats)
     result.update(
-        train_compile_s=first - med,
-        train_step_ms=1e3 * med,
-        train_images_per_s=train_batch / med,
+        train_compile_s=t.first - t.median,
+        train_step_ms=1e3 * t.median,
+        train_images_per_s=train_batch / t.median,
         train_batch=train_batch,
     )
     return result
@@ -158,10 +144,7 @@ def main(argv=None) -> int:
     )
     args = parser.parse_args(argv)
     if args.side_by_side is not None:
-        # compare_bench lives beside this script, not in the package.
-        sys.path.insert(0, str(Path(__file__).resolve().parent))
-        import compare_bench
-
+        compare_bench = load_script(Path(__file__).with_name("compare_bench.py"))
         return compare_bench.main(args.side_by_side)
 
     presets = args.presets or ["small"]

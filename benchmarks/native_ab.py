@@ -2,20 +2,21 @@
 
 Builds each given kernel source into its own library, registers its forward and backward
 under their own FFI names, and times them in one process, alternating the versions call by
-call, so that the slow drift of a shared machine's speed falls on all of them alike (run to
-run, this machine's times move by up to 1.5x; within one alternating run the ratios hold
-to a few percent). It times the two kernel calls on their own, so the backward's cost is
-seen apart from the forward's, and checks that every version's gradients match the first's.
+call, so that the slow drift of a shared machine's speed falls on all of them alike: run to
+run, times on a shared machine move by far more than the differences an A/B looks for, and
+within one alternating run they hold. It times the two kernel calls on their own, so the
+backward's cost is seen apart from the forward's, and checks that every version's
+gradients match the first's. Figures: docs/benchmarks.md.
 
 Usage::
 
-    git show HEAD~1:hmt_jax/ops/csrc/selective_scan_cpu.cc > /tmp/before.cc
-    python benchmarks/native_ab.py /tmp/before.cc hmt_jax/ops/csrc/selective_scan_cpu.cc
+    git show HEAD~1:hmt_jax/ops/csrc/selective_scan_cpu.cc > before.cc
+    python benchmarks/native_ab.py before.cc hmt_jax/ops/csrc/selective_scan_cpu.cc
     taskset -c 0 python benchmarks/native_ab.py A.cc B.cc --stage 2 --batch 8 --repeats 60
 
 Inputs are scan_bench.py's SS2D case (K = 4 directions, N = 16, softplus, D skip, no z).
 Per version: median and minimum ms of the forward (it also writes the checkpoints) and the
-backward, and (forward + backward) / forward, the ratio the issue's goal is about.
+backward, and (forward + backward) / forward, the kernels' own backward-to-forward ratio.
 """
 
 from __future__ import annotations
@@ -23,20 +24,25 @@ from __future__ import annotations
 import argparse
 import ctypes
 import json
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from scan_bench import STAGES, K, N, make_inputs_np  # noqa: E402
+from hmt_jax.ops import scan_native
+from hmt_jax.tools.bench import load_script, time_interleaved
+from hmt_jax.tools.machine import cpu_model
 
-from hmt_jax.ops import scan_native  # noqa: E402
-from hmt_jax.tools.machine import cpu_model  # noqa: E402
+# the SS2D case of the scan benchmark: shapes per stage and its inputs
+_scan_bench = load_script(Path(__file__).with_name("scan_bench.py"))
+STAGES, K, N, make_inputs_np = (
+    _scan_bench.STAGES,
+    _scan_bench.K,
+    _scan_bench.N,
+    _scan_bench.make_inputs_np,
+)
 
 
 def load_version(source: Path, tag: str) -> None:
@@ -104,15 +110,13 @@ def main(argv=None) -> int:
             for x, y in zip(v.pop("grads"), base, strict=True)
         )
 
-    times = [([], []) for _ in versions]
-    for _ in range(args.repeats):
-        for v, (tf, tb) in zip(versions, times, strict=True):
-            t = time.perf_counter()
-            jax.block_until_ready(v["fwd"](u, delta, A, B, C, D, bias, z))
-            tf.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            jax.block_until_ready(v["bwd"](u, delta, A, B, C, D, bias, z, w, v["ckpt"]))
-            tb.append(time.perf_counter() - t)
+    # per round: each version's forward, then its backward
+    calls = []
+    for v in versions:
+        calls.append(lambda v=v: v["fwd"](u, delta, A, B, C, D, bias, z))
+        calls.append(lambda v=v: v["bwd"](u, delta, A, B, C, D, bias, z, w, v["ckpt"]))
+    timed = time_interleaved(calls, repeats=args.repeats)
+    pairs = list(zip(timed[0::2], timed[1::2], strict=True))  # (fwd, bwd) per version
 
     print(
         f"machine: {cpu_model()}, {jax.device_count()} device(s); stage {args.stage}, B={b}, "
@@ -124,14 +128,14 @@ def main(argv=None) -> int:
     )
     print("| --- | ---: | ---: | ---: | ---: | ---: |")
     rows = []
-    for v, (tf, tb) in zip(versions, times, strict=True):
-        mf, mb = statistics.median(tf) * 1e3, statistics.median(tb) * 1e3
+    for v, (tf, tb) in zip(versions, pairs, strict=True):
+        mf, mb = tf.median * 1e3, tb.median * 1e3
         row = {
             "source": v["source"],
             "fwd_ms": mf,
-            "fwd_min_ms": min(tf) * 1e3,
+            "fwd_min_ms": tf.min * 1e3,
             "bwd_ms": mb,
-            "bwd_min_ms": min(tb) * 1e3,
+            "bwd_min_ms": tb.min * 1e3,
             "ratio": (mf + mb) / mf,
             "max_rel_grad_diff": v["max_rel_grad_diff"],
         }

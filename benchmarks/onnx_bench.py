@@ -38,6 +38,7 @@ def benchmark(
 
     from hmt_jax.config import Config
     from hmt_jax.export import export_model, load_exported
+    from hmt_jax.tools.bench import time_calls
     from hmt_jax.tools.machine import cpu_model
     from hmt_jax.train_lib import build_model
 
@@ -56,14 +57,10 @@ def benchmark(
         runners = {"onnxruntime": load_onnx(onnx_path)[0], "jax_export": load_exported(hmt_path)[0]}
         outs = {}
         for name, run in runners.items():
-            for _ in range(warmup):
-                outs[name] = run(x)  # numpy out: both runners block until done
-            times = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                run(x)
-                times.append(time.perf_counter() - t0)
-            report[f"{name}_ms"] = 1e3 * float(np.median(times))
+            # numpy out: both runners block until done; the first call is one of the warm-ups
+            t = time_calls(lambda r=run: r(x), repeats=repeats, warmup=warmup - 1, block=False)
+            outs[name] = t.result
+            report[f"{name}_ms"] = 1e3 * t.median
     a, b = outs["onnxruntime"], outs["jax_export"]
     report["max_rel_diff"] = {
         k: float(np.abs(a[k] - b[k]).max() / np.abs(b[k]).max()) for k in ("q", "angle", "width")

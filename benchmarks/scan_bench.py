@@ -26,7 +26,7 @@ block_until_ready; ns per state update (B K d_inner N L); XLA's buffer assignmen
 
 Usage::
 
-    python benchmarks/scan_bench.py --quick            # stage 1, batch 1, a few minutes
+    python benchmarks/scan_bench.py --quick            # stage 1, batch 1: every impl
     python benchmarks/scan_bench.py --stages 1 2 3 4 --batches 1 8 --json scan_bench.json
 """
 
@@ -35,13 +35,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import statistics
+import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
+
+from hmt_jax.tools.bench import time_calls
 
 K, N = 4, 16
 STAGES = {1: (56, 192), 2: (28, 384), 3: (14, 768), 4: (7, 1536)}  # side, d_inner
@@ -106,13 +107,8 @@ def _torch_worker(b: int, d: int, length: int, repeats: int):
     for threads in (1, 2):
         torch.set_num_threads(threads)
         for i, fn in enumerate((fwd, fwd_bwd)):
-            fn()
-            ts = []
-            for _ in range(repeats):
-                t = time.perf_counter()
-                fn()
-                ts.append(time.perf_counter() - t)
-            out[i] = min(out[i], statistics.median(ts))
+            # torch runs synchronously on the CPU; block=False keeps jax out of this process
+            out[i] = min(out[i], time_calls(fn, repeats=repeats, block=False).median)
     print(json.dumps(out))
 
 
@@ -123,34 +119,16 @@ if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "--torch-wor
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 from hmt_jax.ops import IMPLS, auto_impl, runnable_impls, selective_scan  # noqa: E402
 from hmt_jax.tools.machine import cpu_model  # noqa: E402
 
 
-def timeit(fn, *args, repeats: int, warmup: int = 1) -> float:
-    """Median seconds of fn(*args) after warm-up (compile + ``warmup`` runs); at most 3
-    timed runs when one run takes over a second (the slow implementations)."""
-    jax.block_until_ready(fn(*args))  # compile
-    for _ in range(warmup):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        if time.perf_counter() - t > 1.0:
-            repeats = min(repeats, 3)
-    ts, cs = [], []
-    for _ in range(repeats):
-        t, c = time.perf_counter(), time.process_time()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t)
-        cs.append(time.process_time() - c)
-    CPU_SECONDS[fn] = statistics.median(cs)
-    return statistics.median(ts)
-
-
-# process CPU seconds of the last timeit of each function: on a shared machine the wall
-# time includes waiting for a core, the CPU time does not (XLA's threads all count)
-CPU_SECONDS: dict = {}
+def timeit(fn, *args, repeats: int, warmup: int = 1):
+    """``Timing`` of fn(*args) after a compiling call and ``warmup`` runs: ``.median`` wall
+    seconds and ``.cpu_median`` process CPU seconds (on a shared machine the wall time
+    includes waiting for a core, the CPU time does not; XLA's threads all count). At most 3
+    timed runs when a warm-up run takes over a second (the slow implementations)."""
+    return time_calls(lambda: fn(*args), repeats=repeats, warmup=warmup, slow=(1.0, 3))
 
 
 def make_inputs(b: int, d: int, length: int, seed: int = 0):
@@ -194,18 +172,20 @@ def exp_rates(b: int, d: int, length: int, repeats: int) -> dict[str, float]:
 
         return jnp.sum(jax.lax.scan(step, jnp.zeros_like(A), delta)[0])
 
-    out = {
-        "exp_all": timeit(exp_all, delta, A, repeats=repeats),
-        "exp_loop": timeit(exp_loop, delta, A, repeats=repeats),
+    t_all = timeit(exp_all, delta, A, repeats=repeats)
+    t_loop = timeit(exp_loop, delta, A, repeats=repeats)
+    return {
+        "exp_all": t_all.median,
+        "exp_loop": t_loop.median,
+        "exp_all_cpu": t_all.cpu_median,
+        "exp_loop_cpu": t_loop.cpu_median,
     }
-    out["exp_all_cpu"], out["exp_loop_cpu"] = CPU_SECONDS[exp_all], CPU_SECONDS[exp_loop]
-    return out
 
 
 def copy_bandwidth(nbytes: int, repeats: int) -> float:
     """Bytes per second of x -> x + 1 (read + write) on ``nbytes``-sized float32 arrays."""
     x = jnp.zeros((max(nbytes // 4, 1),), jnp.float32)
-    t = timeit(jax.jit(lambda x: x + 1.0), x, repeats=repeats)
+    t = timeit(jax.jit(lambda x: x + 1.0), x, repeats=repeats).median
     return 2 * x.size * 4 / t
 
 
@@ -267,7 +247,7 @@ def main(argv=None) -> int:
         "backend": backend,
         "device": getattr(device, "device_kind", str(device)),
         "cpu": cpu_model(),
-        "cores": jax.local_device_count() if backend != "cpu" else __import__("os").cpu_count(),
+        "cores": jax.local_device_count() if backend != "cpu" else os.cpu_count(),
         "jax": jax.__version__,
         "auto": auto_impl(),
         "devices": jax.device_count(),
@@ -330,16 +310,17 @@ def main(argv=None) -> int:
                 continue
             reps = args.repeats if not (impl == "pallas" and backend != "gpu") else 1
             try:
-                tf = timeit(fwd, *inp, repeats=reps)
-                tb = timeit(fwd_bwd, inp, w, repeats=reps)
+                timing_f = timeit(fwd, *inp, repeats=reps)
+                timing_b = timeit(fwd_bwd, inp, w, repeats=reps)
             except Exception as e:  # noqa: BLE001 - e.g. a kernel that fails to compile
                 row["skipped"] = f"error: {type(e).__name__}: {str(e)[:200]}"
                 results.append(row)
                 bar.update()
                 continue
+            tf, tb = timing_f.median, timing_b.median
             row["fwd_ms"], row["fwd_bwd_ms"] = tf * 1e3, tb * 1e3
-            row["fwd_cpu_ms"] = CPU_SECONDS[fwd] * 1e3
-            row["fwd_bwd_cpu_ms"] = CPU_SECONDS[fwd_bwd] * 1e3
+            row["fwd_cpu_ms"] = timing_f.cpu_median * 1e3
+            row["fwd_bwd_cpu_ms"] = timing_b.cpu_median * 1e3
             row["fwd_ns_per_update"] = tf * 1e9 / updates
             row["fwd_bwd_ns_per_update"] = tb * 1e9 / updates
             row["fwd_over_exp_all"] = tf / exp["exp_all"]
