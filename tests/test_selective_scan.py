@@ -253,14 +253,20 @@ def test_dispatch_errors_and_auto():
     with pytest.raises(ValueError, match="G dividing D=4"):
         bad = jnp.zeros((1, 3, 2, 5))  # 3 groups do not divide D = 4
         selective_scan(*args[:3], bad, bad)
-    assert auto_impl("cpu") == ("native" if native_available() else "fused")
+    # on CPU auto is the C++ kernel wherever a compiler exists, judged by the compiler on the
+    # PATH rather than by native_available() itself (the build without one:
+    # test_auto_without_a_compiler_warns_and_runs_fused)
+    assert auto_impl("cpu") == ("native" if HAVE_CXX else "fused")
     assert auto_impl("cpu", exportable=True) == "fused"
     assert auto_impl("gpu") == "associative"
-    assert runnable_impls() == [k for k in IMPLS if k != "native" or native_available()]
-    assert auto_impl() in IMPLS
-    y_auto = selective_scan(*args)
     y_ref = selective_scan(*args, impl="reference")
-    assert scale_error(y_auto, y_ref) <= TOL_F32
+    assert scale_error(selective_scan(*args), y_ref) <= TOL_F32  # auto runs here
+    # runnable_impls: all but native where it cannot be built, and each one it lists runs
+    # here and agrees with the reference
+    runnable = runnable_impls()
+    assert set(IMPLS) - set(runnable) == (set() if HAVE_CXX else {"native"})
+    for impl in runnable:
+        assert scale_error(selective_scan(*args, impl=impl), y_ref) <= TOL_F32, impl
 
 
 @needs_cxx
