@@ -1,6 +1,6 @@
 """Speed of the batched grasp evaluator against a plain per-pair loop over skimage.draw.polygon.
 
-    python benchmarks/eval_bench.py              # 1000 cases + the Cornell-sized pipeline, ~2 min
+    python benchmarks/eval_bench.py              # 1000 cases + the Cornell-sized pipeline
     python benchmarks/eval_bench.py --quick      # 200 cases, for a smoke test
     python benchmarks/eval_bench.py --modes      # raster vs polygon IoU on the fixtures only
     python benchmarks/eval_bench.py --pipeline   # only the 885-image pipeline

@@ -2,10 +2,10 @@
 
 Usage::
 
-    python benchmarks/model_bench.py              # small; reference fused associative native, 5 min
-    python benchmarks/model_bench.py --quick      # small, the auto scan, fewer repeats (~1 min)
-    python benchmarks/model_bench.py --presets paper --impls fused associative   # ~4 min each
-    python benchmarks/model_bench.py --json benchmarks/results/model_bench.json
+    python benchmarks/model_bench.py              # small; reference fused associative native
+    python benchmarks/model_bench.py --quick      # small, the auto scan, fewer repeats
+    python benchmarks/model_bench.py --presets paper --impls fused native --skip-train
+    python benchmarks/model_bench.py --json benchmarks/results/model_bench_small.json
     python benchmarks/model_bench.py --side-by-side [compare_bench.py options]   # all models
 
 Every figure is the median of ``--repeats`` timed calls after one warm-up call (which also

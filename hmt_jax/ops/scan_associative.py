@@ -21,10 +21,9 @@ backward saves only the L/chunk carried states: O(B D N L / chunk) memory instea
 O(B D N L), at the cost of recomputing each chunk once. Inside a chunk the prefix is the
 Hillis-Steele doubling (log2(chunk) levels, each one fused elementwise pass over the chunk)
 rather than ``lax.associative_scan``'s odd/even recursion, whose strided slices and
-interleaves cost several passes per level: with chunk 8 the doubling chunked scan measured
-about 2x faster forward and 1.5x faster forward+backward on CPU than the recursion with
-chunk 64 (docs/scan.md). The default chunk is 8 on CPU and 64 elsewhere (fewer sequential
-steps where the parallel levels are cheap).
+interleaves cost several passes per level; on CPU the doubling with chunk 8 is the faster
+of the two, forward and backward (docs/scan.md). The default chunk is 8 on CPU and 64
+elsewhere (fewer sequential steps where the parallel levels are cheap).
 
 Layout: time-major ``(L, B, G, N, Dg)`` with channels minor (vectorised, and the prefix
 slices whole contiguous slabs along the leading axis).

@@ -3,22 +3,25 @@
 Same recurrence, same chunk-checkpointed backward as ``scan_fused`` (a sequential scan that
 discretises inside the step, never materialising ``(B, D, L, N)``; the backward recomputes
 each chunk's states from the state saved at its start), written as a C++ loop
-(``csrc/selective_scan_cpu.cc``) because on XLA:CPU a ``lax.scan`` step costs ~10 us of
-loop overhead, as much as the step's arithmetic at SS2D sizes. The kernel keeps 16
-channels per vector and the state in registers, computes ``exp`` with its own vector
-polynomial (relative error 8e-8), and spreads the (batch, group, channel-block) problems
-over XLA's intra-op thread pool. docs/scan.md has the design and benchmarks.
+(``csrc/selective_scan_cpu.cc``) because on XLA:CPU every ``lax.scan`` step pays a loop
+overhead as large as the step's arithmetic at SS2D sizes. The kernel keeps 16 channels per
+vector and the state in registers, computes ``exp`` with its own vector polynomial (about
+one float32 ulp of relative error), and spreads the (batch, group, channel-block) problems
+over XLA's intra-op thread pool. docs/scan.md has the design, docs/benchmarks.md the
+figures.
 
 The kernel is compiled on first use with the system C++ compiler (``$CXX``, default
 ``c++``; ``-O3 -march=native``) into ``$HMT_JAX_KERNEL_CACHE`` (default
 ``~/.cache/hmt_jax/kernels``), keyed by the source, compiler, flags, jax version and CPU, so
 it is built once per machine. ``native_available()`` says whether that works here; ``auto``
-uses ``native`` on CPU only then, and ``fused`` otherwise. CPU only; not serialisable by
-``jax.export`` (``hmt_jax.export`` replaces it with ``fused``).
+uses ``native`` on CPU only then, and ``fused`` otherwise. CPU only. A default
+``hmt_jax.export`` traces ``fused`` in its place (``jax.export`` gives a custom call no
+compatibility promise); ``--scan-impl native`` keeps it in a CPU-only artifact that records
+``KERNEL_ABI`` (docs/deploy.md).
 
 Like mamba's CUDA kernel, the kernel applies ``delta_bias``, softplus, the skip term ``D u``
 and the gate ``silu(z)`` itself, forward and backward: as separate XLA passes over the
-``(B, D, L)`` arrays they cost as much as the scan (memory-bound on the machines measured).
+``(B, D, L)`` arrays they cost as much as the scan (they are memory-bound).
 """
 
 from __future__ import annotations
@@ -177,7 +180,7 @@ def native_available() -> bool:
         reason = str(e).strip().splitlines()[0][:300]
         warnings.warn(
             f"hmt_jax: the native CPU selective-scan kernel is unavailable, so impl='auto' "
-            f"runs 'fused' (2-10x slower on CPU, docs/scan.md): {reason}",
+            f"runs 'fused' (several times slower on CPU, docs/benchmarks.md): {reason}",
             RuntimeWarning,
             stacklevel=2,
         )
@@ -204,7 +207,7 @@ def _batch_split(call, arg_bdims, out_bdims):
     array, None for arrays without one) made shardable over the batch.
 
     XLA cannot look into a custom call, so by default the SPMD partitioner gathers every
-    operand of one onto every device and runs the whole global batch there (measured: three
+    operand of one onto every device and runs the whole global batch there (three
     all-gathers for a batch-sharded scan on two CPU devices). custom_partitioning tells it
     that the kernel runs per batch shard: operands keep their batch sharding, every other
     dimension is replicated. On one device, ``call`` itself. (``jax.export`` lowers the
@@ -298,8 +301,8 @@ def backward_parts(problems: int, blocks: int) -> int:
     """How many ranges of 16-channel blocks the backward splits each (batch, group) problem
     into: enough for one work item per core (a 16-core host at B=1 with 4 scan directions
     would otherwise run 4 threads), and 1 where the problems already cover the cores. Each
-    part adds a (B, G, N, L) partial of dB and dC (summed here); on the 2-core machine a
-    split that was not needed cost more in page faults of those buffers than it gained."""
+    part adds a (B, G, N, L) partial of dB and dC (summed here), and a split that is not
+    needed costs more in page faults of those buffers than it gains (docs/scan.md)."""
     cores = os.cpu_count() or 1
     return max(1, min(blocks, -(-cores // problems)))
 

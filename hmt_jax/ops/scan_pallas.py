@@ -31,12 +31,12 @@ L to a multiple of ``block_l`` (delta = 0: identity steps). ``block_d`` is the l
 power of two dividing ``D / G`` that does not exceed the requested one, so a channel block
 never straddles two groups.
 
-Verified here (CPU only): the kernels in ``interpret=True`` mode (the Pallas HLO
-interpreter: the grid becomes a loop and every ref access a slice) against the reference,
-outputs and gradients, with and without segments; and that all four kernels lower to
-Triton IR for the ``cuda`` platform (``jax.export`` without a GPU). Not verified without a
-GPU: Triton's compilation to PTX, the run itself and its speed;
-``benchmarks/gpu_check.sh`` runs those checks on a GPU.
+Tests (on a CPU): the kernels in ``interpret=True`` mode (the Pallas HLO interpreter: the
+grid becomes a loop and every ref access a slice) against the reference, outputs and
+gradients, with and without segments; and that all four kernels lower to Triton IR for the
+``cuda`` platform (``jax.export`` without a GPU). Triton's compilation to PTX, the run on a
+GPU and its speed are what ``benchmarks/gpu_check.sh`` checks on a GPU (not yet run:
+docs/roadmap.md).
 """
 
 from __future__ import annotations

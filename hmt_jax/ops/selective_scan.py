@@ -13,9 +13,9 @@ Layouts follow mamba's ``selective_scan_ref``: ``u, delta, z: (B, D, L)``; ``A: 
 dtype; the output is ``(B, D, L)`` in ``u``'s dtype.
 
 ``reference`` is the oracle every faster implementation is tested against. The other
-implementations live in ``scan_associative`` (``associative``, ``chunked``), ``scan_fused``
-and ``scan_pallas``, each next to an import of the reference twin; docs/scan.md explains
-them and the ``auto`` table.
+implementations live in ``scan_associative`` (``associative``, ``chunked``), ``scan_fused``,
+``scan_native`` (the C++ CPU kernel) and ``scan_pallas``, each next to an import of the
+reference twin; docs/scan.md explains them and the ``auto`` table.
 """
 
 from __future__ import annotations
@@ -55,9 +55,9 @@ IMPLS = {
 # docs/scan.md and docs/benchmarks.md): on CPU ``native`` (the fused scan as a C++ kernel)
 # is the fastest forward and forward+backward at every SS2D stage shape, then ``fused``,
 # which is what runs where the kernel cannot be built (no C++ compiler) and what goes into
-# a ``jax.export`` artifact (``EXPORTABLE``). No GPU was available to measure, so the GPU and
-# TPU entries are the XLA-native ``associative`` (it runs everywhere) until
-# benchmarks/gpu_check.sh has measured ``pallas`` on a GPU.
+# a ``jax.export`` artifact (``EXPORTABLE``). Nothing has been measured on a GPU yet
+# (docs/roadmap.md), so the GPU and TPU entries are the XLA-native ``associative`` (it runs
+# everywhere) until benchmarks/gpu_check.sh has measured ``pallas`` on a GPU.
 AUTO = {"cpu": "native", "gpu": "associative", "tpu": "associative"}
 # Stand-ins for impls that are not plain XLA, in portable exports (a custom call that
 # jax.export refuses without an opt-in; hmt_jax.export keeps it only on request).
