@@ -22,6 +22,7 @@ In code::
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 # The paper's protocols (Sec. IV-A): optimiser, batch, epochs, split.
@@ -46,6 +47,10 @@ DATASET_DEFAULTS: dict[str, dict[str, Any]] = {
 
 # The HMT presets' input sizes (hmt_jax.models.hmt.HMTConfig.preset); baselines take any.
 PRESET_IMAGE_SIZE = {"paper": 224, "small": 224, "tiny": 64}
+PRESETS = tuple(PRESET_IMAGE_SIZE)
+# The selective-scan implementations (hmt_jax.ops.IMPLS, and "auto"), named here so that a
+# bad --scan-impl is refused before the dataset is built (tests check the two agree).
+SCAN_IMPLS = ("auto", "reference", "associative", "chunked", "fused", "native", "pallas")
 MODALITIES = ("rgbd", "rgb", "d")
 MODALITY_CHANNELS = {"rgbd": 4, "rgb": 3, "d": 1}
 SPLITS = ("image", "object")
@@ -105,6 +110,12 @@ class Config:
         def bad(field, value, allowed):
             raise ValueError(f"--{field.replace('_', '-')} {value!r}: choose from {allowed}")
 
+        # NaN passes every comparison below unnoticed (and trains a NaN model).
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"--{f.name.replace('_', '-')} {value}: must be a finite number")
+
         if self.dataset not in DATASET_DEFAULTS:
             bad("dataset", self.dataset, tuple(DATASET_DEFAULTS))
         if self.modality not in MODALITIES:
@@ -113,6 +124,10 @@ class Config:
             bad("split", self.split, SPLITS)
         if self.model not in MODELS:
             bad("model", self.model, MODELS)
+        if self.preset not in PRESETS:
+            bad("preset", self.preset, PRESETS)
+        if self.scan_impl not in SCAN_IMPLS:
+            bad("scan_impl", self.scan_impl, SCAN_IMPLS)
         if self.iou_mode not in IOU_MODES:
             bad("iou_mode", self.iou_mode, IOU_MODES)
         if self.lr_schedule not in LR_SCHEDULES:
@@ -136,6 +151,20 @@ class Config:
                 raise ValueError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be >= 1")
         if self.lr <= 0:
             raise ValueError(f"--lr {self.lr}: must be > 0")
+        for name, low in (
+            ("max_steps_per_epoch", 0),
+            ("checkpoint_every_steps", 0),
+            ("num_workers", 0),
+            ("keep_checkpoints", 1),
+            ("max_consecutive_nonfinite", 1),
+            ("image_size", 1),
+        ):
+            value = getattr(self, name)
+            if value is not None and value < low:
+                hint = " (0: full epochs)" if name == "max_steps_per_epoch" else ""
+                raise ValueError(f"--{name.replace('_', '-')} {value}: must be >= {low}{hint}")
+        if not 0.0 <= self.iou_threshold < 1.0:
+            raise ValueError(f"--iou-threshold {self.iou_threshold}: must be in [0, 1)")
 
     @property
     def in_channels(self) -> int:
