@@ -5,8 +5,9 @@
     python train.py --dataset jacquard --manual-dir ~/data/jacquard --preset paper
 
 The per-dataset defaults are the paper's (``hmt_jax.config.DATASET_DEFAULTS``); every flag
-overrides them. Rerunning the same command resumes from the latest checkpoint in --workdir.
-The logic lives in ``hmt_jax.train_lib.train_and_evaluate``.
+overrides them. Rerunning the same command resumes from the latest checkpoint in --workdir
+(with other settings it is refused unless --allow-changed-config); Ctrl-C stops after the
+current step with a checkpoint. The logic lives in ``hmt_jax.train_lib.train_and_evaluate``.
 """
 
 from __future__ import annotations
@@ -15,18 +16,26 @@ import argparse
 import json
 import sys
 
+from hmt_jax import cli
 from hmt_jax.config import (
     DATASET_DEFAULTS,
     IOU_MODES,
     LR_SCHEDULES,
     MODALITIES,
     MODELS,
+    SCAN_IMPLS,
     SPLITS,
     Config,
 )
 
 
 def parse_args(argv=None) -> tuple[Config, str]:
+    config, workdir, _ = parse_command(argv)
+    return config, workdir
+
+
+def parse_command(argv=None) -> tuple[Config, str, dict]:
+    """-> (config, workdir, options of the run: ``allow_changed_config``)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--dataset", default="synthetic_grasp", choices=tuple(DATASET_DEFAULTS))
     p.add_argument("--dataset-config", help="TFDS builder config (e.g. jacquard: perfect|stereo)")
@@ -40,7 +49,9 @@ def parse_args(argv=None) -> tuple[Config, str]:
     p.add_argument("--folds", type=int, help="k of k-fold cross-validation (1: one split)")
     p.add_argument("--model", choices=MODELS)
     p.add_argument("--preset", choices=("paper", "small", "tiny"))
-    p.add_argument("--scan-impl", help="selective-scan implementation (default auto)")
+    p.add_argument(
+        "--scan-impl", choices=SCAN_IMPLS, help="selective-scan implementation (default auto)"
+    )
     for part, what in (
         ("cnn", "the CNN encoder branch"),
         ("transformer", "the Swin Transformer branch"),
@@ -64,21 +75,30 @@ def parse_args(argv=None) -> tuple[Config, str]:
     p.add_argument("--checkpoint-every-steps", type=int)
     p.add_argument("--iou-mode", choices=IOU_MODES)
     p.add_argument("--workdir", help="run folder (default: runs/<dataset>)")
+    p.add_argument(
+        "--allow-changed-config",
+        action="store_true",
+        help="resume the run in --workdir although its stored config.json has other settings",
+    )
+    cli.add_debug_flag(p)
     args = vars(p.parse_args(argv))
+    options = {"allow_changed_config": args.pop("allow_changed_config")}
+    args.pop("debug")
     dataset = args.pop("dataset")
     workdir = args.pop("workdir") or f"runs/{dataset}"
     try:
         config = Config.for_dataset(dataset, **args)
     except ValueError as e:
         p.error(str(e))
-    return config, workdir
+    return config, workdir, options
 
 
-def main(argv=None) -> int:
-    config, workdir = parse_args(argv)
+def main(argv=None, *, on_step=None) -> int:
+    """``on_step``: called after each training step (``train_lib.train_fold``)."""
+    config, workdir, options = parse_command(argv)
     from hmt_jax.train_lib import train_and_evaluate
 
-    report = train_and_evaluate(config, workdir)
+    report = train_and_evaluate(config, workdir, on_step=on_step, **options)
     acc = report.get("accuracy_mean", report.get("accuracy"))
     print(json.dumps({k: v for k, v in report.items() if k != "per_fold"}, indent=2))
     print(f"validation grasp accuracy: {100 * acc:.2f}%  (report: {workdir}/report.json)")
@@ -86,4 +106,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli.run(main))

@@ -36,7 +36,10 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from hmt_jax import cli
 from hmt_jax.config import DATASET_DEFAULTS, LR_SCHEDULES, MODALITIES, SPLITS, Config
+from hmt_jax.files import atomic_write_text
+from hmt_jax.workdir import RESUMABLE_CHANGES, config_differences
 
 # Display order and names of the paper (D, RGB, RGB-D).
 MODALITY_ORDER = ("d", "rgb", "rgbd")
@@ -122,7 +125,7 @@ __all__ = [
 ]
 
 
-class RunConflictError(RuntimeError):
+class RunConflictError(cli.UserError):
     pass
 
 
@@ -224,10 +227,6 @@ def row_keys(table: str, modalities: Sequence[str] = MODALITY_ORDER) -> list[str
 # --------------------------------------------------------------------------- running
 
 
-def _config_json(config: Config) -> dict:
-    return json.loads(json.dumps(config.to_dict()))
-
-
 def check_conflicts(plan: Plan, workdir: Path) -> None:
     """Raises before any training if a run folder holds another configuration's run."""
     for run in plan.runs:
@@ -236,10 +235,10 @@ def check_conflicts(plan: Plan, workdir: Path) -> None:
             if (workdir / run.name / "report.json").exists():
                 raise RunConflictError(f"{path.parent}: report.json without config.json")
             continue
-        saved, want = json.loads(path.read_text()), _config_json(run.config)
-        diff = sorted(k for k in set(saved) | set(want) if saved.get(k) != want.get(k))
+        saved = json.loads(path.read_text())
+        diff = config_differences(saved, run.config, ignore=RESUMABLE_CHANGES)
         if diff:
-            detail = ", ".join(f"{k}: {saved.get(k)!r} there, {want.get(k)!r} here" for k in diff)
+            detail = ", ".join(diff)
             raise RunConflictError(
                 f"{path} is a run of another configuration ({detail}); choose another "
                 "--workdir or delete that folder"
@@ -448,8 +447,8 @@ def render_markdown(table: dict) -> str:
 def write_table(plan: Plan, reports: dict, workdir: Path, command: str = "") -> dict:
     table = table_json(plan, reports, command)
     workdir.mkdir(parents=True, exist_ok=True)
-    (workdir / f"{plan.table}.json").write_text(json.dumps(table, indent=2))
-    (workdir / f"{plan.table}.md").write_text(render_markdown(table))
+    atomic_write_text(workdir / f"{plan.table}.json", json.dumps(table, indent=2))
+    atomic_write_text(workdir / f"{plan.table}.md", render_markdown(table))
     return table
 
 
@@ -487,7 +486,9 @@ def parse_args(argv=None):
     p.add_argument("--num-workers", type=int)
     p.add_argument("--workdir", help="default: runs/experiments/DATASET[-CONFIG]")
     p.add_argument("--dry-run", action="store_true", help="print the runs, train nothing")
+    cli.add_debug_flag(p)
     args = vars(p.parse_args(argv))
+    args.pop("debug")
     table, dataset, budget = args.pop("table"), args.pop("dataset"), args.pop("budget")
     max_steps = args.pop("max_steps_per_epoch")
     workdir = args.pop("workdir") or "runs/experiments/" + dataset + (
@@ -526,4 +527,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli.run(main, prog="python -m hmt_jax.experiments"))

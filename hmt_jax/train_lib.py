@@ -9,17 +9,18 @@ What a run writes under ``workdir`` (per fold in ``workdir/fold_k`` with cross-v
 
 Rerunning the same command resumes from the latest checkpoint. Training is deterministic for
 a seed, so a run killed at any point and restarted ends with the parameters an uninterrupted
-run reaches.
+run reaches. What guards a run against faults (a second run on the folder, changed settings,
+a failed save, a signal, a damaged checkpoint) is in ``hmt_jax.workdir`` and
+``hmt_jax.checkpoints``; docs/reliability.md lists each fault and what is kept.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import math
-import os
-import signal
 import sys
 import time
 from pathlib import Path
@@ -32,14 +33,27 @@ from flax import nnx
 from tqdm.auto import tqdm
 
 from hmt_jax import parallel
+from hmt_jax.checkpoints import (
+    discard_after,
+    finish_saves,
+    raise_save_errors,
+    remove_unfinished_saves,
+    restore_newest_intact,
+    save_error,
+    stop_on_signals,
+    stop_training,
+)
+from hmt_jax.cli import RunError
 from hmt_jax.config import Config
 from hmt_jax.evaluation import EvalResult, aggregate_folds, evaluate_batches
+from hmt_jax.files import atomic_write_text
 from hmt_jax.models.loss import grasp_loss_terms
+from hmt_jax.workdir import claim_workdir, truncate_metrics
 
 log = logging.getLogger("hmt_jax.train")
 
 
-class NonFiniteLossError(RuntimeError):
+class NonFiniteLossError(RunError):
     pass
 
 
@@ -158,7 +172,11 @@ def save_model_checkpoint(manager, step, state, metadata, metrics=None, data_sta
     items = {"state": ocp.args.StandardSave(state), "meta": ocp.args.JsonSave(metadata)}
     if data_state is not None:
         items["data"] = ocp.args.JsonSave(data_state)
-    manager.save(step, args=ocp.args.Composite(**items), metrics=metrics)
+    finish_saves(manager)  # orbax waits for the previous save anyway: name its failure
+    try:
+        manager.save(step, args=ocp.args.Composite(**items), metrics=metrics)
+    except Exception as e:  # noqa: BLE001 - a save that fails at once (a full disk) stops the run
+        raise save_error(manager, e, step) from e
 
 
 def restore_checkpoint(path_or_manager, abstract_state, step=None, with_data=True):
@@ -166,7 +184,10 @@ def restore_checkpoint(path_or_manager, abstract_state, step=None, with_data=Tru
     if isinstance(path_or_manager, ocp.CheckpointManager):
         manager = path_or_manager
     else:
-        manager = ocp.CheckpointManager(Path(path_or_manager).absolute())
+        manager = ocp.CheckpointManager(
+            Path(path_or_manager).absolute(),
+            options=ocp.CheckpointManagerOptions(read_only=True, create=False),
+        )
     step = manager.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"no checkpoint in {manager.directory}")
@@ -227,8 +248,14 @@ def _log_epoch(workdir: Path, writer, record: dict):
         writer.flush()
 
 
-def train_fold(config: Config, workdir: str | Path, data) -> dict:
-    """Trains one split (``data`` from ``hmt_jax.data.make_task``) and returns its report."""
+def train_fold(config: Config, workdir: str | Path, data, *, on_step=None, stop=None) -> dict:
+    """Trains one split (``data`` from ``hmt_jax.data.make_task``) and returns its report.
+
+    ``on_step(step, checkpoints)``, if given, is called after each step once its checkpoint
+    saves are issued (``checkpoints``: the latest-checkpoint manager; its saves may still be
+    in flight). ``stop`` (``hmt_jax.checkpoints.stop_on_signals``): when set, the run saves
+    and raises ``TrainingInterrupted`` after the step.
+    """
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     mesh = parallel.make_mesh()
@@ -255,6 +282,7 @@ def train_fold(config: Config, workdir: str | Path, data) -> dict:
     train_step = jax.jit(make_train_step(graphdef), donate_argnums=0)
     predict = jax.jit(make_predict_fn(graphdef))
 
+    remove_unfinished_saves(workdir / "checkpoints", workdir / "best")
     latest, best = _checkpoint_managers(workdir, config)
     metadata = {
         "config": config.to_dict(),
@@ -262,12 +290,16 @@ def train_fold(config: Config, workdir: str | Path, data) -> dict:
         "val_size": data.val_size,
     }
     start_step, data_state = 0, None
-    if latest.latest_step() is not None:
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
-        state, _, data_state = restore_checkpoint(latest, abstract)
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
+    restored = restore_newest_intact(
+        latest, lambda s: restore_checkpoint(latest, abstract, s), workdir
+    )
+    if restored is not None:
+        start_step, (state, _, data_state) = restored
         state = parallel.replicate(state, mesh)
-        start_step = int(latest.latest_step())
         tqdm.write(f"resumed from step {start_step} in {latest.directory}", file=sys.stderr)
+    truncate_metrics(workdir, start_step)
+    discard_after(start_step, latest, best)
 
     train_iter = data.train_iterator(num_epochs=config.epochs, seed=config.seed)
     if data_state is not None:
@@ -277,10 +309,11 @@ def train_fold(config: Config, workdir: str | Path, data) -> dict:
     if jax.process_index() == 0:
         from tensorboardX import SummaryWriter
 
-        writer = SummaryWriter(str(workdir / "tb"))
+        # Hides the events of a run before this one past the resumed step.
+        writer = SummaryWriter(
+            str(workdir / "tb"), purge_step=start_step + 1 if start_step else None
+        )
 
-    # Tests kill the run here (a real SIGKILL, no cleanup) to check that resuming is exact.
-    kill_at = int(os.environ.get("HMT_TEST_SIGKILL_AT_STEP", "0"))
     consecutive_bad = 0
     report = None
     step = start_step
@@ -294,6 +327,8 @@ def train_fold(config: Config, workdir: str | Path, data) -> dict:
     )
     epoch_acc = _Epoch()
     t_epoch = time.perf_counter()
+    if stop is not None:
+        stop.armed = True  # a signal now ends the run after its step, with a checkpoint
     while step < total_steps:
         batch = next(train_iter)
         batch = parallel.shard_batch({"image": batch["image"], "target": batch["target"]}, mesh)
@@ -301,6 +336,7 @@ def train_fold(config: Config, workdir: str | Path, data) -> dict:
         state, out = train_step(state, batch)
         loss = float(out["loss"])
         finite = bool(out["finite"])
+        raise_save_errors(latest, best)  # a save that failed meanwhile stops the run now
         step += 1
         dt = time.perf_counter() - t0
         if finite:
@@ -334,9 +370,6 @@ def train_fold(config: Config, workdir: str | Path, data) -> dict:
             and not end_of_epoch
         ):
             save_model_checkpoint(latest, step, state, metadata, data_state=train_iter.get_state())
-        if step == kill_at:
-            latest.wait_until_finished()
-            os.kill(os.getpid(), signal.SIGKILL)
         if end_of_epoch:
             epoch = step // steps_per_epoch
             epoch_acc.seconds = time.perf_counter() - t_epoch
@@ -361,45 +394,77 @@ def train_fold(config: Config, workdir: str | Path, data) -> dict:
             )
             _log_epoch(workdir, writer, record)
             save_model_checkpoint(latest, step, state, metadata, data_state=train_iter.get_state())
-            save_model_checkpoint(
-                best, step, state, metadata, metrics={"val_accuracy": result.accuracy}
-            )
+            if epoch_acc.skipped < epoch_acc.steps:  # not the unchanged model of a skipped epoch
+                save_model_checkpoint(
+                    best, step, state, metadata, metrics={"val_accuracy": result.accuracy}
+                )
             report = {**result.summary(), "epoch": epoch, "step": step}
             epoch_acc = _Epoch()
             t_epoch = time.perf_counter()
+        if on_step is not None:
+            on_step(step, latest)
+        if stop:
+            bar.close()
+            now = (latest, step, state, metadata)
+            save = functools.partial(save_model_checkpoint, *now, data_state=train_iter.get_state())
+            stop_training(stop, step, latest, [best], save)
     bar.close()
-    latest.wait_until_finished()
-    best.wait_until_finished()
+    finish_saves(latest, best)
+    if stop is not None:
+        stop.armed = False
     if writer is not None:
         writer.close()
+    if best.latest_step() is None:
+        raise NonFiniteLossError(
+            f"every training step was non-finite ({step} steps): nothing was learned and no "
+            f"best checkpoint saved; lower --lr (now {config.lr}) or check the data"
+        )
     if report is None:  # Resumed a finished run: evaluate the final state once more.
         result = _evaluate(predict, state, mesh, data, config)
         report = {**result.summary(), "epoch": config.epochs, "step": step}
     report["best_val_accuracy"] = _best_accuracy(workdir)
     report["split"] = data.split_report
-    (workdir / "report.json").write_text(json.dumps(report, indent=2))
+    atomic_write_text(workdir / "report.json", json.dumps(report, indent=2))
     return report
 
 
-def train_and_evaluate(config: Config, workdir: str | Path) -> dict:
-    """Trains (every fold, with cross-validation) and returns the validation report."""
+def train_and_evaluate(
+    config: Config, workdir: str | Path, *, allow_changed_config: bool = False, on_step=None
+) -> dict:
+    """Trains (every fold, with cross-validation) and returns the validation report.
+
+    Holds ``workdir`` for the run: another process training there, or a run there of other
+    settings (unless ``allow_changed_config``), is refused before anything is built
+    (``hmt_jax.workdir``). SIGINT / SIGTERM stop the run after the current step with a
+    checkpoint (``TrainingInterrupted``). ``on_step``: see ``train_fold``.
+    """
+    parallel.maybe_initialize_distributed()
+    with (
+        claim_workdir(
+            workdir, config, allow_changed=allow_changed_config, lock=jax.process_index() == 0
+        ),
+        stop_on_signals() as stop,
+    ):
+        return _train_folds(config, Path(workdir), on_step=on_step, stop=stop)
+
+
+def _train_folds(config: Config, workdir: Path, *, on_step, stop) -> dict:
     from hmt_jax.data import make_task
 
-    parallel.maybe_initialize_distributed()
-    workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
-    (workdir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
+    atomic_write_text(workdir / "config.json", json.dumps(config.to_dict(), indent=2))
     folds = [config.fold] if config.fold is not None else list(range(config.folds))
     if config.folds == 1:
         data = make_task(config, workdir=workdir)
-        return train_fold(config, workdir, data)
+        return train_fold(config, workdir, data, on_step=on_step, stop=stop)
     reports = []
     for k in folds:
         fold_cfg = config.replace(fold=k)
         data = make_task(fold_cfg, workdir=workdir)
-        reports.append(train_fold(fold_cfg, workdir / f"fold_{k}", data))
+        reports.append(
+            train_fold(fold_cfg, workdir / f"fold_{k}", data, on_step=on_step, stop=stop)
+        )
     summary = {"per_fold": reports, **aggregate_folds(reports)}
-    (workdir / "report.json").write_text(json.dumps(summary, indent=2))
+    atomic_write_text(workdir / "report.json", json.dumps(summary, indent=2))
     return summary
 
 

@@ -39,6 +39,43 @@ def two_cpu_devices_env() -> dict:
     }
 
 
+# train.py in a child process with a hook (train.main's on_step) that, after step AT, sends
+# the process the signal HOW: SIGKILL once the latest checkpoint is on disk (no cleanup runs,
+# as with a machine that dies), or SIGINT / SIGTERM at once (a save may be in flight).
+TRAIN_WITH_SIGNAL = r"""
+import os, signal, sys
+sys.path.insert(0, sys.argv[1])
+import train
+from hmt_jax import cli
+
+at, how = int(sys.argv[2]), getattr(signal, sys.argv[3])
+# As in a terminal: a shell's background job (CI, this test's parent) starts ignoring SIGINT.
+signal.signal(signal.SIGINT, signal.default_int_handler)
+
+def hook(step, checkpoints):
+    if step == at:
+        if how == signal.SIGKILL:
+            checkpoints.wait_until_finished()
+        os.kill(os.getpid(), how)
+
+sys.exit(cli.run(lambda argv: train.main(argv, on_step=hook), sys.argv[4:], prog="train.py"))
+"""
+
+
+def train_with_signal(args, at: int, how: str, timeout: int = 900):
+    """Runs train.py ``args`` in a child process that gets signal ``how`` after step ``at``."""
+    import subprocess
+    import sys
+
+    return subprocess.run(
+        [sys.executable, "-c", TRAIN_WITH_SIGNAL, str(REPO), str(at), how, *map(str, args)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
 FIXTURES = REPO / "tests" / "fixtures"
 # The real Jacquard sample pack lives beside the repository and is never copied into it.
 SHARED = Path(os.environ.get("HMT_SHARED", REPO.parent / "shared"))

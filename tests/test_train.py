@@ -6,7 +6,6 @@ All runs use the 48-scene ``smoke`` config of the synthetic dataset, built once 
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -15,7 +14,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 import pytest
-from conftest import needs_cxx, two_cpu_devices_env
+from conftest import needs_cxx, train_with_signal, two_cpu_devices_env
 
 from hmt_jax.config import Config
 
@@ -60,12 +59,10 @@ def _np(x):
     return np.asarray(x)
 
 
-def _run_cli(args, env_extra=None, check=True):
-    env = {**os.environ, **(env_extra or {})}
+def _run_cli(args, check=True):
     proc = subprocess.run(
         [sys.executable, str(REPO / "train.py"), *args],
         cwd=REPO,
-        env=env,
         capture_output=True,
         text=True,
         timeout=900,
@@ -150,9 +147,7 @@ def test_sigkill_mid_epoch_then_resume_equals_uninterrupted(data_dir, tmp_path):
         "fused",
     ]
     killed = tmp_path / "killed"
-    proc = _run_cli(
-        [*args, "--workdir", str(killed)], {"HMT_TEST_SIGKILL_AT_STEP": "2"}, check=False
-    )
+    proc = train_with_signal([*args, "--workdir", killed], at=2, how="SIGKILL")
     assert proc.returncode == -9, proc.stderr[-2000:]  # SIGKILL, no cleanup ran
     assert _final_params(killed)[0] == 2  # the mid-epoch checkpoint (epoch 1 has 3 steps)
     resumed = _run_cli([*args, "--workdir", str(killed)])

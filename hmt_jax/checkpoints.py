@@ -1,0 +1,272 @@
+"""Checkpoints that survive faults: failed saves, signals, damaged files.
+
+The training loop (``hmt_jax.train_lib.train_fold``) saves with orbax in the background. This
+module is what keeps that safe:
+
+* ``remove_unfinished_saves``: a save cut short (the process was killed while writing) leaves
+  an orbax temporary folder; it is removed, and named, before a run resumes.
+* ``raise_save_errors``: a background save that failed (a full disk) stops the run at the
+  next step with one ``CheckpointSaveError`` naming the path, the cause and what was kept,
+  not at the next save an epoch later; its partial folder is removed.
+* ``restore_newest_intact``: a checkpoint that cannot be read back is moved aside (named on
+  one line) and the one before it restored; ``discard_after`` then deletes the checkpoints
+  newer than that step (a best one), which the resumed run saves again.
+* ``stop_on_signals``: SIGINT / SIGTERM set a flag that the loop checks after each step; it
+  then finishes the pending saves, saves the current step and raises ``TrainingInterrupted``
+  saying what was kept. A second signal interrupts at once (the pending save is then left
+  unfinished and removed by the next run).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import shutil
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+from hmt_jax.cli import RunError, UserError
+
+# orbax writes step N to "N.orbax-checkpoint-tmp..." and renames it to "N" when complete.
+TMP_MARK = ".orbax-checkpoint-tmp"
+DAMAGED_DIR = "damaged_checkpoints"
+
+
+class CheckpointSaveError(RunError):
+    pass
+
+
+class DamagedCheckpointError(UserError):
+    pass
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Training stopped by a signal after saving; ``signum`` is the signal's number."""
+
+    def __init__(self, message: str, signum: int):
+        super().__init__(message)
+        self.signum = signum
+
+
+def _say(message: str) -> None:
+    from tqdm.auto import tqdm
+
+    tqdm.write(message, file=sys.stderr)
+
+
+def cause(exc: BaseException, limit: int = 300) -> str:
+    """The innermost cause of ``exc``, one line: what tensorstore / the OS said."""
+    while (exc.__cause__ or exc.__context__) is not None:
+        exc = exc.__cause__ or exc.__context__
+    text = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def remove_unfinished_saves(*directories: str | Path, say: bool = True) -> list[Path]:
+    """Deletes orbax's temporary folders under ``directories`` (``say``: naming each on
+    stderr); -> what was deleted."""
+    removed = []
+    for d in map(Path, directories):
+        if not d.is_dir():
+            continue
+        for p in sorted(d.iterdir()):
+            if TMP_MARK in p.name:
+                shutil.rmtree(p, ignore_errors=True)
+                removed.append(p)
+                if say:
+                    _say(f"removed {p}: an unfinished checkpoint save (a run stopped mid-write)")
+    return removed
+
+
+def _join_orbax_writers(timeout: float = 60.0) -> None:
+    """Waits for the writer threads of a failed save: orbax reports the first failure while
+    the others go on writing, and removing the folder under them, or exiting the process,
+    makes each of them print a traceback."""
+    deadline = time.monotonic() + timeout
+    for t in threading.enumerate():
+        if t is not threading.current_thread() and type(t).__module__.startswith("orbax."):
+            t.join(max(0.0, deadline - time.monotonic()))
+
+
+def save_error(manager, exc: BaseException, step: int | None = None) -> CheckpointSaveError:
+    """The error to raise for a failed save in ``manager``, after removing its partial folder
+    (``step``: the one being saved; by default read from that folder's name)."""
+    _join_orbax_writers()
+    manager.reload()
+    removed = remove_unfinished_saves(manager.directory, say=False)
+    if step is None and removed:
+        step = removed[0].name.split(".")[0]
+    steps = manager.all_steps()
+    kept = f"kept step {max(steps)}, the newest complete one" if steps else "none is complete"
+    return CheckpointSaveError(
+        f"saving checkpoint step {step if step is not None else '?'} in {manager.directory} "
+        f"failed: {cause(exc)}; {kept}: fix that and rerun the same command to resume"
+    )
+
+
+def raise_save_errors(*managers) -> None:
+    """Raises CheckpointSaveError for a background save that has failed (module doc)."""
+    for m in managers:
+        if not m.is_saving_in_progress():
+            try:
+                m.wait_until_finished()  # joins the finished save; raises what it raised
+            except Exception as e:  # noqa: BLE001 - whatever stopped the save is reported
+                raise save_error(m, e) from e
+
+
+def finish_saves(*managers) -> None:
+    """Waits for the pending saves; a failed one raises CheckpointSaveError."""
+    for m in managers:
+        try:
+            m.wait_until_finished()
+        except Exception as e:  # noqa: BLE001
+            raise save_error(m, e) from e
+
+
+def _readable(manager, step: int) -> bool:
+    """Whether checkpoint ``step`` reads back as saved (without a target structure)."""
+    import orbax.checkpoint as ocp
+
+    items = {"state": ocp.args.StandardRestore(), "meta": ocp.args.JsonRestore()}
+    try:
+        manager.restore(step, args=ocp.args.Composite(**items))
+    except Exception:  # noqa: BLE001 - any failure to read is damage
+        return False
+    return True
+
+
+def restore_or_explain(manager, step: int, restore: Callable[[int], Any]) -> Any:
+    """``restore(step)``, or DamagedCheckpointError naming the checkpoint if its files do not
+    read back. A checkpoint that reads but does not fit (another model) raises as it was."""
+    try:
+        return restore(step)
+    except Exception as e:  # noqa: BLE001 - sorted below into damage and mismatch
+        if _readable(manager, step):
+            raise
+        raise DamagedCheckpointError(
+            f"checkpoint {Path(manager.directory) / str(step)} is damaged: {cause(e)}"
+        ) from e
+
+
+def restore_newest_intact(
+    manager, restore: Callable[[int], Any], workdir: str | Path
+) -> tuple[int, Any] | None:
+    """-> (step, ``restore(step)``) of the newest checkpoint in ``manager`` that reads back,
+    or None if there is none. Each damaged one newer than it is moved to
+    ``<workdir>/damaged_checkpoints/`` (so that the run can save that step again) and named.
+    """
+    damaged = []
+    for step in sorted(manager.all_steps(), reverse=True):
+        try:
+            return step, restore_or_explain(manager, step, restore)
+        except DamagedCheckpointError as e:
+            src = Path(manager.directory) / str(step)
+            dest = Path(workdir) / DAMAGED_DIR / f"{src.parent.name}-{step}"
+            if dest.exists():
+                shutil.rmtree(dest)
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            shutil.move(src, dest)
+            manager.reload()
+            damaged.append(str(dest))
+            _say(f"{e}; moved it to {dest}")
+    if damaged:
+        raise DamagedCheckpointError(
+            f"no intact checkpoint in {manager.directory}; the damaged ones were moved to "
+            f"{Path(workdir) / DAMAGED_DIR}: rerun to start the run afresh"
+        )
+    return None
+
+
+def discard_after(step: int, *managers) -> list[int]:
+    """Deletes the checkpoints newer than ``step`` that a run resuming from ``step`` will
+    save again (a best checkpoint of the epoch after a lost one); -> the steps deleted."""
+    gone = []
+    for m in managers:
+        for s in sorted(m.all_steps()):
+            if s > step:
+                m.delete(s)
+                gone.append(s)
+                _say(f"removed {Path(m.directory) / str(s)}: newer than step {step}, resumed from")
+    return gone
+
+
+class StopRequest:
+    """Set (``signum``) by the first SIGINT / SIGTERM while ``stop_on_signals`` is active and
+    the training loop has armed it (``armed``); unarmed, a signal stops at once."""
+
+    signum: int | None = None
+    armed: bool = False
+
+    def __bool__(self) -> bool:
+        return self.signum is not None
+
+
+@contextlib.contextmanager
+def stop_on_signals(signals=(signal.SIGINT, signal.SIGTERM)) -> Iterator[StopRequest]:
+    """A StopRequest that SIGINT / SIGTERM set instead of interrupting, while armed (module
+    doc). Outside the training loop (building the dataset, the final report) a signal raises
+    TrainingInterrupted at once. Only in the main thread (where Python runs signal handlers)
+    and not for a signal the process was started ignoring (a shell's background job ignores
+    SIGINT); elsewhere it is never set."""
+    stop = StopRequest()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    previous = {}
+
+    def handler(signum, frame):
+        name = signal.Signals(signum).name
+        if not stop.armed:
+            raise TrainingInterrupted(f"stopped by {name} (no training step under way)", signum)
+        stop.signum = signum
+        for s, h in previous.items():  # a second signal acts at once
+            signal.signal(s, h)
+        _say(
+            f"\n{name}: stopping after this step, once its checkpoint is saved (send it again "
+            "to stop at once)"
+        )
+
+    for s in signals:
+        if signal.getsignal(s) is not signal.SIG_IGN:
+            previous[s] = signal.signal(s, handler)
+    try:
+        yield stop
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def stop_training(stop: StopRequest, step: int, latest, others, save: Callable[[], None]):
+    """Ends a run that ``stop`` asks to stop: finishes the pending saves, saves ``step`` to
+    ``latest`` unless it was just saved, and raises TrainingInterrupted saying what was kept."""
+    finish_saves(latest, *others)
+    if latest.latest_step() != step:
+        save()
+        finish_saves(latest)
+    name = signal.Signals(stop.signum).name
+    raise TrainingInterrupted(
+        f"stopped by {name} at step {step}: kept checkpoint step {step} in {latest.directory}; "
+        "rerun the same command to resume",
+        stop.signum,
+    )
+
+
+__all__ = [
+    "CheckpointSaveError",
+    "DamagedCheckpointError",
+    "StopRequest",
+    "discard_after",
+    "TrainingInterrupted",
+    "finish_saves",
+    "raise_save_errors",
+    "remove_unfinished_saves",
+    "restore_newest_intact",
+    "restore_or_explain",
+    "save_error",
+    "stop_on_signals",
+    "stop_training",
+]
