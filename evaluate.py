@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from hmt_jax import cli
 from hmt_jax.config import DATASET_DEFAULTS, IOU_MODES, SPLITS
 
 
@@ -30,6 +31,7 @@ def main(argv=None) -> int:
     p.add_argument("--iou-mode", choices=IOU_MODES)
     p.add_argument("--figures", type=int, default=0, help="write N PNG figures")
     p.add_argument("--out", help="output folder (default: <workdir>/eval)")
+    cli.add_debug_flag(p)
     args = p.parse_args(argv)
 
     from hmt_jax.evaluate_lib import evaluate
@@ -62,4 +64,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli.run(main))

@@ -18,9 +18,11 @@ import orbax.checkpoint as ocp
 from flax import nnx
 from tqdm.auto import tqdm
 
+from hmt_jax.checkpoints import restore_or_explain
 from hmt_jax.config import Config
 from hmt_jax.evaluation import aggregate_folds, evaluate_batches, maps_from_prediction
 from hmt_jax.figures import grasp_figure, save_png
+from hmt_jax.files import atomic_write_text
 from hmt_jax.grasp.geometry import grasp_to_points
 
 
@@ -29,15 +31,23 @@ def load_model(checkpoint: str | Path, config: Config | None = None):
     from hmt_jax.train_lib import init_state, restore_checkpoint
 
     checkpoint = Path(checkpoint).absolute()
+    if not checkpoint.is_dir():
+        raise FileNotFoundError(f"{checkpoint}: no such checkpoint folder")
     if (checkpoint / "meta").is_dir() or (checkpoint / "state").is_dir():
         manager_dir, step = checkpoint.parent, int(checkpoint.name)
     else:
         manager_dir, step = checkpoint, None
-    manager = ocp.CheckpointManager(manager_dir)
+    manager = ocp.CheckpointManager(
+        manager_dir, options=ocp.CheckpointManagerOptions(read_only=True, create=False)
+    )
     step = manager.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"{checkpoint}: no checkpoint found (expected a step folder)")
-    meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+    meta = restore_or_explain(
+        manager,
+        step,
+        lambda s: manager.restore(s, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"],
+    )
     saved = Config(**meta["config"])
     config = (
         saved
@@ -55,7 +65,9 @@ def load_model(checkpoint: str | Path, config: Config | None = None):
     )
     graphdef, state = init_state(config)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
-    restored, _, _ = restore_checkpoint(manager, abstract, step, with_data=False)
+    restored, _, _ = restore_or_explain(
+        manager, step, lambda s: restore_checkpoint(manager, abstract, s, with_data=False)
+    )
     model, _ = nnx.merge(graphdef, restored)
     model.eval()
     return model, config
@@ -133,9 +145,10 @@ def evaluate(
     from hmt_jax.data import make_task
 
     path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such run folder or checkpoint")
     overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
     out_dir = Path(out_dir) if out_dir else (path if path.is_dir() else path.parent) / "eval"
-    out_dir.mkdir(parents=True, exist_ok=True)
     per_fold, latency, fig_paths = [], None, []
     for fold, ckpt in _fold_checkpoints(path):
         model, saved = load_model(ckpt)
@@ -170,5 +183,5 @@ def evaluate(
             "angle_threshold_deg": 30,
         },
     }
-    (out_dir / "eval_report.json").write_text(json.dumps(report, indent=2))
+    atomic_write_text(out_dir / "eval_report.json", json.dumps(report, indent=2))
     return report

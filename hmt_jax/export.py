@@ -21,7 +21,9 @@ without this package's network definitions. The batch dimension is symbolic.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
+import struct
 import sys
 import zipfile
 from pathlib import Path
@@ -29,6 +31,9 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from hmt_jax import cli
+from hmt_jax.files import atomic_output
 
 FORMAT_VERSION = 1
 
@@ -165,12 +170,14 @@ def export_model(
         (b, config.image_size, config.image_size, config.in_channels), jnp.float32
     )
     exported = jax.export.export(fn, platforms=platforms, disabled_checks=checks)(spec)
+    blob = bytes(exported.serialize())
     meta = {**model_meta(config, num_grasps, "B"), "platforms": list(platforms), **meta_scan}
+    meta["payload_sha256"] = hashlib.sha256(blob).hexdigest()
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
+    # Written whole or not at all: a full disk leaves no truncated .hmt under the final name.
+    with atomic_output(out) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
         z.writestr("meta.json", json.dumps(meta, indent=2))
-        z.writestr("model.jaxexport", bytes(exported.serialize()))
+        z.writestr("model.jaxexport", blob)
     return out
 
 
@@ -210,15 +217,28 @@ def load_exported(path: str | Path):
         with zipfile.ZipFile(path) as z:
             meta = json.loads(z.read("meta.json"))
             blob = z.read("model.jaxexport")
-    except (zipfile.BadZipFile, KeyError, FileNotFoundError) as e:
+    except (zipfile.BadZipFile, KeyError, FileNotFoundError, json.JSONDecodeError) as e:
         raise ValueError(f"{path}: not an hmt export ({e})") from None
     if meta.get("format_version") != FORMAT_VERSION:
         raise ValueError(
             f"{path}: export format {meta.get('format_version')} is not {FORMAT_VERSION}"
         )
+    # Exports older than the checksum have none; a zip's CRC only covers what was written.
+    digest = meta.get("payload_sha256")
+    if digest is not None and hashlib.sha256(blob).hexdigest() != digest:
+        raise ValueError(
+            f"{path}: damaged export: model.jaxexport ({len(blob)} bytes) does not match the "
+            "checksum in meta.json (written only in part?); export the model again"
+        )
     if meta.get("scan_impl") == "native":
         _load_native_kernel(path, meta)
-    exported = jax.export.deserialize(bytearray(blob))
+    try:
+        exported = jax.export.deserialize(bytearray(blob))
+    except (struct.error, ValueError, IndexError, TypeError) as e:  # a cut-off flatbuffer
+        raise ValueError(
+            f"{path}: damaged export: model.jaxexport ({len(blob)} bytes) does not deserialize "
+            f"({type(e).__name__}: {e}); export the model again"
+        ) from None
 
     def call(image):
         image = np.asarray(image, np.float32)
@@ -246,6 +266,7 @@ def main(argv=None) -> int:
         help="hmt: comma-separated lowering targets (default cpu,cuda; --scan-impl native: cpu)",
     )
     p.add_argument("--batch", type=int, default=1, help="onnx: the (fixed) batch size")
+    cli.add_debug_flag(p)
     p.add_argument(
         "--scan-impl",
         default=None,
@@ -283,7 +304,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli.run(main, prog="python -m hmt_jax.export"))
 
 
 __all__ = ["export_model", "inference_fn", "load_exported"]

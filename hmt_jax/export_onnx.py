@@ -43,6 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hmt_jax.files import atomic_write_bytes
+
 OUTPUTS = ("q", "angle", "width", "grasps", "corners")
 META_KEY = "hmt_meta"
 ONNX_SCAN_IMPLS = ("reference", "fused")
@@ -156,7 +158,7 @@ def export_onnx(
     entry.key, entry.value = META_KEY, json.dumps(meta)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_bytes(proto.SerializeToString())
+    atomic_write_bytes(out, proto.SerializeToString())
     return out
 
 

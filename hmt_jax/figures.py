@@ -10,6 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from hmt_jax.files import atomic_write_bytes
+
 GT_COLOUR = (0, 200, 0)  # RGB
 PRED_COLOUR = (230, 30, 30)
 PRED_JAW_COLOUR = (30, 30, 230)
@@ -66,7 +68,7 @@ def grasp_figure(rgb, q, angle, width, pred_points, gt_points=None, title: str =
 
 def save_png(path: str | Path, rgb_image: np.ndarray) -> Path:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(rgb_image, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write {path}")
-    return path
+    ok, png = cv2.imencode(".png", cv2.cvtColor(rgb_image, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError(f"{path}: PNG encoding failed for an image of shape {rgb_image.shape}")
+    return atomic_write_bytes(path, png.tobytes())
