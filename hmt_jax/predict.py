@@ -8,6 +8,11 @@
     g = predictor.to_robot(grasps, depth, cam)[0]               # best grasp, robot frame
     g.position, g.yaw, g.opening_m
 
+Inputs are checked, not guessed: RGB is ``(H, W, 3)`` uint8 in R, G, B order (``cv2.imread``
+gives B, G, R), depth ``(H, W)`` float metres. A sensor's integer depth (millimetres) is
+refused unless ``depth_scale`` says how many metres one unit is (0.001 for millimetres), and
+a depth image whose median is outside ``DEPTH_RANGE_M`` is refused as being in other units.
+
 ``predict`` takes the centred square crop of the image (side min(H, W)), resizes it to the
 network's input size, runs the network and the reference post-processing, and maps the
 grasps back to the input image's pixels. Grasp synthesis (the paper's Sec. III-C): the best
@@ -73,6 +78,64 @@ def _valid_depth(depth: np.ndarray) -> np.ndarray:
     return np.isfinite(depth) & (depth > 0)
 
 
+# The depths a grasping camera sees, in metres (0.05 m: closer than any depth sensor measures;
+# 20 m: farther than any table-top scene): a median outside is another unit (mm, cm).
+DEPTH_RANGE_M = (0.05, 20.0)
+
+
+def check_rgb(rgb) -> np.ndarray:
+    """-> ``rgb`` as an (H, W, 3) uint8 array, or ValueError naming what was given."""
+    a = np.asarray(rgb)
+    if a.ndim != 3 or a.shape[-1] != 3:
+        gray = a.ndim == 2 or (a.ndim == 3 and a.shape[-1] == 1)
+        raise ValueError(
+            f"rgb must be (H, W, 3) uint8, got shape {a.shape}"
+            + (" (a grayscale image: stack it to 3 channels)" if gray else "")
+        )
+    if a.dtype != np.uint8:
+        given, hint = "", ""
+        if np.issubdtype(a.dtype, np.floating) and a.size:
+            lo, hi = float(np.nanmin(a)), float(np.nanmax(a))
+            given = f" with values in [{lo:.3g}, {hi:.3g}]"
+            if hi <= 1.0:
+                hint = ": pass (rgb * 255).round().astype(np.uint8)"
+        raise ValueError(f"rgb is {a.dtype}{given}; expected uint8 in [0, 255]{hint}")
+    return a
+
+
+def check_depth(depth, depth_scale: float | None = None) -> np.ndarray:
+    """(H, W) or (H, W, 1) depth -> (H, W) float metres, or ValueError naming what was
+    given. ``depth_scale``: metres per unit of ``depth`` (0.001 for millimetres); without it
+    depth must be float metres."""
+    d = np.asarray(depth)
+    if d.ndim == 3 and d.shape[-1] == 1:
+        d = d[..., 0]
+    if d.ndim != 2:
+        raise ValueError(f"depth must be (H, W) metres, got shape {d.shape}")
+    if depth_scale is None:
+        if not np.issubdtype(d.dtype, np.floating):
+            raise ValueError(
+                f"depth is {d.dtype}: expected float metres; for a sensor's integer "
+                "millimetres pass depth_scale=0.001"
+            )
+        d = d.astype(np.promote_types(d.dtype, np.float32), copy=False)
+    else:
+        if not (np.isfinite(depth_scale) and depth_scale > 0):
+            raise ValueError(f"depth_scale={depth_scale}: must be a positive number")
+        d = d.astype(np.float64) * depth_scale
+    valid = _valid_depth(d)
+    if valid.any():
+        median = float(np.median(d[valid]))
+        lo, hi = DEPTH_RANGE_M
+        if not lo <= median <= hi:
+            scale = "" if depth_scale is None else f" after depth_scale={depth_scale}"
+            raise ValueError(
+                f"depth median is {median:.4g}{scale}, expected metres ({lo}-{hi} m): "
+                "millimetres? pass depth_scale=0.001"
+            )
+    return d
+
+
 class GraspPredictor:
     def __init__(self, infer, meta: dict):
         self._infer = infer  # image (B, S, S, C) normalised -> output dict
@@ -117,8 +180,9 @@ class GraspPredictor:
 
     # ------------------------------------------------------------------ pixels
 
-    def preprocess(self, rgb=None, depth=None):
-        """-> (network input (1, S, S, C), (r0, c0, side)) from the full-size images."""
+    def preprocess(self, rgb=None, depth=None, depth_scale: float | None = None):
+        """-> (network input (1, S, S, C), (r0, c0, side)) from the full-size images
+        (checked by ``check_rgb`` / ``check_depth``)."""
         from hmt_jax.data.transforms import network_input
 
         ref = rgb if rgb is not None else depth
@@ -129,6 +193,10 @@ class GraspPredictor:
         missing = [n for n in needs if given[n] is None]
         if missing:
             raise ValueError(f"this model takes {self.modality!r} input: pass {missing}")
+        if "rgb" in needs:
+            rgb = given["rgb"] = check_rgb(rgb)
+        if "depth" in needs:
+            depth = given["depth"] = check_depth(depth, depth_scale)
         h, w = np.shape(ref)[:2]
         for name in needs:
             if np.shape(given[name])[:2] != (h, w):
@@ -142,7 +210,7 @@ class GraspPredictor:
                 rgb_c, (S, S), interpolation=cv2.INTER_AREA if s > S else cv2.INTER_LINEAR
             )
         if depth is not None and "depth" in needs:
-            d = np.asarray(depth, np.float32)[r0 : r0 + s, c0 : c0 + s]
+            d = depth[r0 : r0 + s, c0 : c0 + s]
             valid = _valid_depth(d)
             if not valid.any():
                 raise ValueError("depth has no valid pixel (all NaN, zero or negative)")
@@ -153,9 +221,11 @@ class GraspPredictor:
         x = network_input(rgb_s, depth_s, self.modality)  # (S, S, C)
         return x[None].astype(np.float32), (r0, c0, s)
 
-    def predict(self, rgb=None, depth=None) -> PixelGrasps:
-        """rgb (H, W, 3) uint8 and/or depth (H, W) metres -> grasps in the input's pixels."""
-        x, (r0, c0, s) = self.preprocess(rgb, depth)
+    def predict(self, rgb=None, depth=None, depth_scale: float | None = None) -> PixelGrasps:
+        """rgb (H, W, 3) uint8 and/or depth (H, W) metres -> grasps in the input's pixels.
+
+        ``depth_scale``: metres per unit of ``depth`` (0.001 for a sensor's millimetres)."""
+        x, (r0, c0, s) = self.preprocess(rgb, depth, depth_scale)
         out = self._infer(x)
         g = out["grasps"][0]  # (k, 5) at network resolution
         keep = ~np.isnan(g[:, 0])
@@ -179,10 +249,15 @@ class GraspPredictor:
 
     @staticmethod
     def to_robot(
-        grasps: PixelGrasps, depth: np.ndarray, camera: CameraModel, neighbourhood: int = 5
+        grasps: PixelGrasps,
+        depth: np.ndarray,
+        camera: CameraModel,
+        neighbourhood: int = 5,
+        depth_scale: float | None = None,
     ) -> list[RobotGrasp]:
-        """Pixel grasps + depth (H, W) metres -> grasps in the robot base frame."""
-        depth = np.asarray(depth, np.float64)
+        """Pixel grasps + depth (H, W) metres (or units of ``depth_scale`` metres) -> grasps
+        in the robot base frame."""
+        depth = check_depth(depth, depth_scale).astype(np.float64)
         T = np.asarray(camera.cam_to_base, np.float64)
         if T.shape != (4, 4):
             raise ValueError(f"cam_to_base must be (4, 4), got {T.shape}")

@@ -102,3 +102,59 @@ def test_predict_rejects_wrong_input():
         pred.predict(rgb=np.zeros((40, 40, 3), np.uint8), depth=np.ones((30, 40)))
     with pytest.raises(ValueError, match="no valid pixel"):
         pred.predict(rgb=np.zeros((40, 40, 3), np.uint8), depth=np.zeros((40, 40)))
+
+
+def _recording_predictor(modality):
+    """A predictor over a stand-in network that records its input and finds no grasp."""
+    seen = {}
+    channels = {"d": 1, "rgb": 3, "rgbd": 4}[modality]
+
+    def infer(x):
+        seen["x"] = x
+        q = np.zeros((1, 32, 32), np.float32)
+        return {
+            "grasps": np.full((1, 1, 5), np.nan, np.float32),
+            "corners": np.zeros((1, 1, 4, 2), np.float32),
+            **{"q": q, "angle": q, "width": q},
+        }
+
+    meta = {"image_size": 32, "in_channels": channels, "modality": modality, "num_grasps": 1}
+    return GraspPredictor(infer, meta), seen
+
+
+def test_depth_in_millimetres_is_refused_or_converted():
+    pred, seen = _recording_predictor("d")
+    depth = np.full((40, 40), 0.7, np.float32)
+    depth[5:15, 10:20] = 0.65
+    mm = np.round(depth * 1000).astype(np.uint16)  # a sensor's raw depth
+    with pytest.raises(ValueError, match=r"depth is uint16: expected float metres; .*=0\.001"):
+        pred.predict(depth=mm)
+    with pytest.raises(ValueError, match=r"depth median is 700, expected metres \(0\.05-20\.0 m\)"):
+        pred.predict(depth=mm.astype(np.float32))
+    pred.predict(depth=depth)
+    in_metres = seen["x"]
+    pred.predict(depth=mm, depth_scale=0.001)  # stated units are converted
+    np.testing.assert_allclose(seen["x"], in_metres, atol=1e-6)
+    with pytest.raises(ValueError, match=r"depth must be \(H, W\) metres, got shape \(40, 40, 3\)"):
+        pred.predict(depth=np.repeat(depth[..., None], 3, axis=-1))
+    # to_robot checks the same: millimetres as metres put the grasp hundreds of metres away.
+    cam, g = _camera_looking_down(), _grasps([(120, 140)], [0.0], [10.0])
+    with pytest.raises(ValueError, match="depth median is 800, expected metres"):
+        GraspPredictor.to_robot(g, np.full((200, 200), 800.0), cam)
+    (a,) = GraspPredictor.to_robot(g, np.full((200, 200), 800, np.uint16), cam, depth_scale=1e-3)
+    assert a.depth_m == pytest.approx(0.8) and a.opening_m == pytest.approx(10 * 0.8 / 500)
+
+
+def test_rgb_dtype_range_and_shape_are_named():
+    pred, _ = _recording_predictor("rgb")
+    rgb01 = np.random.default_rng(0).uniform(0.0, 1.0, (40, 40, 3)).astype(np.float32)
+    with pytest.raises(
+        ValueError, match=r"rgb is float32 .*; expected uint8 .*: pass \(rgb \* 255"
+    ):
+        pred.predict(rgb=rgb01)
+    with pytest.raises(ValueError, match=r"rgb is float64 with values in \[0, 255\]; expected"):
+        pred.predict(rgb=np.linspace(0, 255, 40 * 40 * 3).reshape(40, 40, 3))
+    for gray in (np.zeros((40, 40), np.uint8), np.zeros((40, 40, 1), np.uint8)):
+        with pytest.raises(ValueError, match=r"must be \(H, W, 3\) uint8, got shape .*grayscale"):
+            pred.predict(rgb=gray)
+    pred.predict(rgb=(rgb01 * 255).round().astype(np.uint8))  # the conversion it suggests
