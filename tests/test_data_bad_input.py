@@ -4,6 +4,7 @@ and named in the build summary (and an all-bad dataset stops the build)."""
 
 from __future__ import annotations
 
+import logging
 import shutil
 from pathlib import Path
 
@@ -27,10 +28,15 @@ def copy_dummy(tmp_path):
 
 @pytest.mark.parametrize("name", ["cornell", "jacquard", "ocid_grasp"])
 def test_missing_manual_dir_names_it(tmp_path, name):
+    from hmt_jax.data import builder_class
+
     missing = tmp_path / "nowhere"
     with pytest.raises(FileNotFoundError, match=str(missing)) as err:
         prepare(name, tmp_path / "tfds", missing)
-    assert "manual dir" in str(err.value)  # and the download instructions follow
+    msg = str(err.value)
+    assert msg.startswith(f"{name}: manual dir {missing} does not exist or is empty.\n")
+    instructions = builder_class(name).MANUAL_DOWNLOAD_INSTRUCTIONS.strip().splitlines()[0]
+    assert msg.count(instructions.strip()) == 1  # the download instructions, once
 
 
 @pytest.mark.parametrize(
@@ -85,15 +91,20 @@ def test_annotation_without_valid_rectangle_is_skipped_and_reported(tmp_path, co
     assert any(k["path"] == str(bad) and k["line"] == 1 for k in summary["skipped_rectangle_lines"])
 
 
-def test_malformed_annotation_lines_are_listed_with_their_line(tmp_path, copy_dummy):
+def test_malformed_annotation_lines_are_listed_with_their_line(tmp_path, copy_dummy, caplog):
     manual = copy_dummy("jacquard")
     f = sorted(manual.rglob("*_grasps.txt"))[0]
     good = f.read_text().splitlines()
     f.write_text("\n".join([good[0], "1;2;3", good[1], "a;b;c;d;e"]) + "\n")
-    builder = prepare("jacquard", tmp_path / "tfds", manual)
+    with caplog.at_level(logging.WARNING, logger="hmt_jax.data.builders"):
+        builder = prepare("jacquard", tmp_path / "tfds", manual)
     summary = build_summary(builder)
     lines = [(Path(k["path"]).name, k["line"]) for k in summary["skipped_rectangle_lines"]]
     assert lines == [(f.name, 2), (f.name, 4)]
+    # Shown as a warning (on the terminal), not only counted in the metadata.
+    shown = "\n".join(r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING)
+    assert "left out 2 annotation rectangles" in shown
+    assert f"left out {f} line 2: " in shown and f"left out {f} line 4: " in shown
     assert len(builder.as_data_source("train")[0]["grasps"]) == 2
 
 

@@ -123,3 +123,22 @@ def test_unknown_kind_and_unreadable_file_exit_2(tmp_path, capsys):
     assert out[1].startswith("ERROR") and "grasp_teleport" in out[1]
     assert out[2].startswith("ERROR") and "g.npz" in out[2]
     assert out[3].startswith("ERROR") and "missing.npz" in out[3]
+
+
+def test_bad_files_are_named_and_the_others_still_checked(tmp_path, capsys):
+    notes = tmp_path / "notes.npz"
+    notes.write_text("not numpy at all")
+    with np.load(FIXTURES / "grasp_draw.npz") as z:
+        meta = json.loads(str(z["meta"]))
+    unknown = _rewrite(FIXTURES / "grasp_draw.npz", tmp_path / "u.npz", meta={**meta, "kind": "x"})
+    with np.load(FIXTURES / "double_conv_0.npz") as z:
+        meta = json.loads(str(z["meta"]))
+    del meta["config"]["cin"]
+    no_key = _rewrite(FIXTURES / "double_conv_0.npz", tmp_path / "k.npz", meta=meta)
+    good = str(FIXTURES / "grasp_iou_pairs.npz")
+    assert parity.main([str(notes), str(unknown), str(no_key), good]) == 2
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == f"ERROR {notes}: not an .npz file (not a zip archive)"
+    assert out[1].startswith(f"ERROR {unknown}: unknown fixture kind 'x'")
+    assert out[2] == f"ERROR {no_key}: meta['config'] has no 'cin'"
+    assert out[3].startswith("PASS") and len(out) == 4

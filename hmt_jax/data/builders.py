@@ -70,9 +70,15 @@ class GraspBuilder:
         """The manual dir; raises with the instructions if it or a ``required`` entry is missing."""
         try:
             manual = dl_manager.manual_dir
-        except AssertionError as e:  # tfds raises a bare AssertionError when it does not exist
+        except AssertionError:  # tfds's message repeats the instructions: say it once
+            given = getattr(dl_manager, "_manual_dir", None)
+            what = (
+                f"manual dir {given} does not exist or is empty"
+                if given
+                else "no manual dir given (--manual-dir)"
+            )
             raise FileNotFoundError(
-                f"{self.name}: manual dir missing ({e}).\n{self.MANUAL_DOWNLOAD_INSTRUCTIONS}"
+                f"{self.name}: {what}.\n{self.MANUAL_DOWNLOAD_INSTRUCTIONS}"
             ) from None
         manual = Path(manual)
         if not manual.is_dir():
@@ -156,10 +162,16 @@ class BuildSummary:
             s += f"\n  skipped {sk.path}: {sk.reason}"
         if len(self.skipped) > 20:
             s += f"\n  ... and {len(self.skipped) - 20} more (see metadata.json)"
+        for sk in self.skipped_lines[:20]:
+            s += f"\n  left out {sk['path']} line {sk['line']}: {sk['reason']}"
+        if len(self.skipped_lines) > 20:
+            s += f"\n  ... and {len(self.skipped_lines) - 20} more lines (see metadata.json)"
         return s
 
     def log(self) -> None:
-        log.warning(self.describe()) if self.skipped else log.info(self.describe())
+        # Anything left out is shown (WARNING reaches the terminal; INFO does not by default).
+        bad = self.skipped or self.skipped_lines
+        log.warning(self.describe()) if bad else log.info(self.describe())
 
 
 def builder_class(name: str) -> type:

@@ -12,8 +12,9 @@ one line per file::
 
     PASS  grasp_iou_pairs   tests/fixtures/grasp_iou_pairs.npz  worst: iou mismatches 0/4000
 
-Exit status: 0 if every file passes, 1 if any comparison fails, 2 if a file is unreadable or
-of a kind we do not know. Checkers read shapes and configs from the fixture itself, so files
+Exit status: 0 if every file passes, 1 if any comparison fails, 2 if a file is unreadable, of
+a kind we do not know, lacks an entry its checker needs, or its checker fails (the other
+files are still checked). Checkers read shapes and configs from the fixture itself, so files
 recorded with other seeds, sizes or counts work as well.
 
 Closeness of float arrays is measured as ``max|got - want| / max(max|want|, tiny)``, the
@@ -29,6 +30,7 @@ import dataclasses
 import importlib
 import json
 import sys
+import zipfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -54,6 +56,18 @@ CHECKERS: dict[str, str] = {
 
 class FixtureError(Exception):
     """A fixture file that cannot be read or dispatched (exit status 2)."""
+
+
+class _Section(dict):
+    """A fixture's ``meta`` or its ``config``: a key a checker needs and the file lacks is a
+    FixtureError naming the file, so that the other files are still checked."""
+
+    def __init__(self, path: Path, name: str, items: dict):
+        super().__init__(items)
+        self._path, self._name = path, name
+
+    def __missing__(self, key):
+        raise FixtureError(f"{self._path}: {self._name} has no {key!r}")
 
 
 @dataclasses.dataclass
@@ -84,7 +98,7 @@ class Fixture:
 
     @property
     def config(self) -> dict:
-        return self.meta.get("config", {})
+        return _Section(self.path, "meta['config']", self.meta.get("config", {}))
 
 
 @dataclasses.dataclass
@@ -145,6 +159,10 @@ def exact(name: str, got, want, tol: int = 0) -> Comparison:
 
 def load_fixture(path: str | Path) -> Fixture:
     path = Path(path)
+    if not path.is_file():
+        raise FixtureError(f"{path}: no such file")
+    if not zipfile.is_zipfile(path):  # np.load would call any other file "pickled data"
+        raise FixtureError(f"{path}: not an .npz file (not a zip archive)")
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
@@ -156,14 +174,17 @@ def load_fixture(path: str | Path) -> Fixture:
         meta = json.loads(str(arrays.pop("meta")))
     except json.JSONDecodeError as e:
         raise FixtureError(f"{path}: 'meta' is not valid JSON ({e})") from None
-    if "kind" not in meta:
+    if not isinstance(meta, dict) or "kind" not in meta:
         raise FixtureError(f"{path}: 'meta' has no 'kind'")
-    return Fixture(path, meta, arrays)
+    return Fixture(path, _Section(path, "meta", meta), arrays)
 
 
-def checker_for(kind: str) -> Callable[[Fixture], list[Comparison]]:
+def checker_for(kind: str, path: str | Path = "") -> Callable[[Fixture], list[Comparison]]:
     if kind not in CHECKERS:
-        raise FixtureError(f"unknown fixture kind {kind!r}; known: {', '.join(sorted(CHECKERS))}")
+        where = f"{path}: " if path else ""
+        raise FixtureError(
+            f"{where}unknown fixture kind {kind!r}; known: {', '.join(sorted(CHECKERS))}"
+        )
     module, _, fn = CHECKERS[kind].partition(":")
     return getattr(importlib.import_module(module), fn)
 
@@ -171,7 +192,7 @@ def checker_for(kind: str) -> Callable[[Fixture], list[Comparison]]:
 def check_file(path: str | Path) -> tuple[Fixture, list[Comparison]]:
     """Loads and checks one fixture. Raises FixtureError for unreadable or unknown files."""
     fx = load_fixture(path)
-    comparisons = checker_for(fx.kind)(fx)
+    comparisons = checker_for(fx.kind, path)(fx)
     if not comparisons:
         raise FixtureError(f"{path}: checker for {fx.kind!r} compared nothing")
     return fx, comparisons
@@ -192,6 +213,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             fx, comps = check_file(f)
         except FixtureError as e:
             print(f"ERROR {e}")
+            status = 2
+            continue
+        except Exception as e:  # noqa: BLE001 - one broken file must not hide the others
+            print(f"ERROR {f}: the checker failed ({type(e).__name__}: {e})")
             status = 2
             continue
         failed = [c for c in comps if not c.ok]
