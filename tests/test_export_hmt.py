@@ -152,3 +152,44 @@ export.export_model(*tiny_export_model(), {str(tmp_path / "two.hmt")!r}, 3, ("cp
     model = tiny_export_model()
     x = peak_images(2)
     assert_matches_live(export.load_exported(tmp_path / "two.hmt")[0](x), _live(model, x), REL)
+
+
+def test_damaged_or_interrupted_export_is_named_never_half_written(model, tmp_path, monkeypatch):
+    import errno
+
+    path = export.export_model(*model, tmp_path / "m.hmt", K, platforms=("cpu",))
+    good = path.read_bytes()
+    with zipfile.ZipFile(path) as z:
+        meta, blob = json.loads(z.read("meta.json")), z.read("model.jaxexport")
+    # A valid zip around half a payload: the checksum in meta.json names it ...
+    half = tmp_path / "half.hmt"
+    with zipfile.ZipFile(half, "w") as z:
+        z.writestr("meta.json", json.dumps(meta))
+        z.writestr("model.jaxexport", blob[: len(blob) // 2])
+    with pytest.raises(
+        ValueError, match="half.hmt: damaged export: .* does not match the checksum"
+    ):
+        export.load_exported(half)
+    # ... and without one (an export made before it) the bytes fail to deserialize by name,
+    # not as a bare struct.error.
+    del meta["payload_sha256"]
+    with zipfile.ZipFile(half, "w") as z:
+        z.writestr("meta.json", json.dumps(meta))
+        z.writestr("model.jaxexport", blob[: len(blob) // 2])
+    with pytest.raises(ValueError, match=r"half.hmt: damaged export: .* does not deserialize"):
+        export.load_exported(half)
+
+    # A full disk while writing over an existing export: the old file stays whole.
+    real = zipfile.ZipFile.writestr
+
+    def full_disk(self, name, data, *args, **kwargs):
+        if name == "model.jaxexport":
+            real(self, name, data[:1000], *args, **kwargs)
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, name, data, *args, **kwargs)
+
+    monkeypatch.setattr(zipfile.ZipFile, "writestr", full_disk)
+    with pytest.raises(OSError, match="No space left on device"):
+        export.export_model(*model, path, K, platforms=("cpu",))
+    assert path.read_bytes() == good
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["half.hmt", "m.hmt"]  # no temp file

@@ -1,0 +1,416 @@
+"""Faults and bad input around a training run: each ends in one clear message, keeps what was
+done and loses nothing silently (docs/reliability.md lists them with these tests).
+
+Training runs use the tiny preset on the 48-scene ``smoke`` config with the flags of the
+resume test in tests/test_train.py (2 epochs of 3 steps), so that they share its compiled
+programs through the persistent compilation cache.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import logging
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+from conftest import REPO, train_with_signal
+
+from hmt_jax import cli
+from hmt_jax.checkpoints import CheckpointSaveError, DamagedCheckpointError
+from hmt_jax.config import Config
+from hmt_jax.workdir import (
+    ConfigChangedError,
+    WorkdirBusyError,
+    WorkdirLock,
+    check_resumable,
+    config_differences,
+    truncate_metrics,
+)
+
+sys.path.insert(0, str(REPO))
+import evaluate  # noqa: E402
+import train  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    from hmt_jax.data import prepare
+
+    d = tmp_path_factory.mktemp("tfds")
+    prepare("synthetic_grasp", d, None, "smoke")
+    return d
+
+
+def _args(data_dir, *extra):
+    return [
+        *("--dataset-config", "smoke", "--data-dir", str(data_dir), "--preset", "tiny"),
+        *("--epochs", "2", "--batch-size", "4", "--max-steps-per-epoch", "3"),
+        *("--checkpoint-every-steps", "2", "--scan-impl", "fused"),
+        *extra,
+    ]
+
+
+def _steps(directory: Path) -> list[str]:
+    return sorted(p.name for p in directory.iterdir()) if directory.is_dir() else []
+
+
+def _rows(workdir: Path) -> list[dict]:
+    return [json.loads(x) for x in (workdir / "metrics.jsonl").read_text().splitlines()]
+
+
+# --------------------------------------------------------------------------- signals
+
+
+@pytest.fixture(scope="module")
+def interrupted(data_dir, tmp_path_factory):
+    """A run sent SIGINT just after its first epoch ended (step 3 of 6), while the epoch's
+    checkpoint saves are still in flight."""
+    workdir = tmp_path_factory.mktemp("interrupted") / "run"
+    proc = train_with_signal(_args(data_dir, "--workdir", workdir), at=3, how="SIGINT")
+    return workdir, proc
+
+
+def test_sigint_finishes_the_pending_save_and_says_what_was_kept(interrupted):
+    workdir, proc = interrupted
+    assert proc.returncode == 130, proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr
+    assert "SIGINT: stopping after this step, once its checkpoint is saved" in proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last == (
+        f"train.py: error: stopped by SIGINT at step 3: kept checkpoint step 3 in "
+        f"{(workdir / 'checkpoints').absolute()}; rerun the same command to resume"
+    )
+    # Complete checkpoints only (no orbax temporary folder), the epoch's among them.
+    assert _steps(workdir / "checkpoints") == ["2", "3"]
+    assert _steps(workdir / "best") == ["3"]
+    mgr = ocp.CheckpointManager((workdir / "checkpoints").absolute())
+    meta = mgr.restore(3, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+    assert meta["config"]["epochs"] == 2
+    assert [r["step"] for r in _rows(workdir)] == [3]
+
+
+def test_unfinished_and_damaged_checkpoints_are_named_and_resume_truncates_the_metrics(
+    interrupted, data_dir, tmp_path, capsys
+):
+    from hmt_jax.train_lib import train_and_evaluate
+
+    workdir = tmp_path / "run"
+    shutil.copytree(interrupted[0], workdir)
+    data = workdir / "checkpoints" / "3" / "state" / "ocdbt.process_0" / "d"
+    max(data.iterdir(), key=lambda p: p.stat().st_size).unlink()  # one data file lost
+    unfinished = workdir / "checkpoints" / "4.orbax-checkpoint-tmp"  # a save cut short
+    (unfinished / "state").mkdir(parents=True)
+    config, _ = train.parse_args(_args(data_dir))
+    report = train_and_evaluate(config, workdir)
+    err = capsys.readouterr().err
+    assert f"removed {unfinished}: an unfinished checkpoint save" in err
+    moved = workdir / "damaged_checkpoints" / "checkpoints-3"
+    assert f"checkpoint {(workdir / 'checkpoints' / '3').absolute()} is damaged: " in err
+    assert f"moved it to {moved}" in err and moved.is_dir()
+    assert "resumed from step 2" in err
+    # The epoch-1 row came from the lost step 3: dropped on resume, then written once again.
+    assert "dropped 1 row(s) after step 2" in err
+    assert [(r["epoch"], r["step"]) for r in _rows(workdir)] == [(1, 3), (2, 6)]
+    assert report["step"] == 6 and _steps(workdir / "checkpoints")[-1] == "6"
+
+
+def test_evaluate_names_a_damaged_checkpoint(interrupted, tmp_path, capsys):
+    from hmt_jax.evaluate_lib import evaluate as evaluate_run
+
+    workdir = tmp_path / "run"
+    shutil.copytree(interrupted[0], workdir)
+    (workdir / "best" / "3" / "state" / "manifest.ocdbt").unlink()
+    with pytest.raises(DamagedCheckpointError, match="best/3 is damaged: "):
+        evaluate_run(workdir)
+    status = cli.run(evaluate.main, ["--workdir", str(workdir)], prog="evaluate.py")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == 2 and len(err) == 1 and "Traceback" not in err[0]
+    assert err[0].startswith(
+        f"evaluate.py: error: checkpoint {(workdir / 'best' / '3').absolute()}"
+    )
+    assert not (workdir / "eval").exists()
+
+
+def test_signals_outside_the_loop_stop_at_once_inside_after_the_step():
+    import os
+    import signal
+
+    from hmt_jax.checkpoints import TrainingInterrupted, stop_on_signals
+
+    before = signal.getsignal(signal.SIGTERM)
+    with stop_on_signals() as stop:
+        # Unarmed (building the dataset): at once, nothing to wait for.
+        with pytest.raises(TrainingInterrupted, match="stopped by SIGTERM") as e:
+            os.kill(os.getpid(), signal.SIGTERM)
+        assert cli.exit_status(e.value) == 143
+        stop.armed = True  # the training loop: noted, acted on after the step
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stop.signum == signal.SIGTERM
+        assert signal.getsignal(signal.SIGTERM) is before  # a second one acts at once
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+# --------------------------------------------------------------------------- full disk
+
+
+def test_full_disk_stops_the_run_at_the_failed_save(data_dir, tmp_path, monkeypatch):
+    from orbax.checkpoint._src.handlers import json_checkpoint_handler as jch
+
+    from hmt_jax.train_lib import train_and_evaluate
+
+    real = jch.JsonCheckpointHandler._save_fn
+
+    async def full_disk(self, item, directory):
+        if "checkpoints/2." in str(directory):  # the mid-epoch save of step 2
+            raise OSError(errno.ENOSPC, "No space left on device", str(directory / "metadata"))
+        return await real(self, item, directory)
+
+    monkeypatch.setattr(jch.JsonCheckpointHandler, "_save_fn", full_disk)
+    seen = []
+    workdir = tmp_path / "run"
+    config, _ = train.parse_args(_args(data_dir))
+    with pytest.raises(CheckpointSaveError) as err:
+        train_and_evaluate(config, workdir, on_step=lambda step, _: seen.append(step))
+    msg = str(err.value)
+    assert msg.startswith(f"saving checkpoint step 2 in {(workdir / 'checkpoints').absolute()}")
+    assert "No space left on device" in msg and "rerun the same command to resume" in msg
+    assert seen[-1] <= 3  # at once: the next step, not the next save an epoch later
+    assert _steps(workdir / "checkpoints") == []  # the partial folder is gone
+    assert cli.exit_status(err.value) == cli.EXIT_FAILED
+
+
+# --------------------------------------------------------------------------- non-finite
+
+
+class _NaNImages:
+    """A real task whose training images are NaN: every step is non-finite."""
+
+    def __init__(self, task):
+        self.task = task
+        self.train_size, self.val_size = task.train_size, task.val_size
+        self.split_report = task.split_report
+
+    def train_iterator(self, num_epochs=None, seed=0):
+        inner = self.task.train_iterator(num_epochs=num_epochs, seed=seed)
+
+        class It:
+            def __next__(self):
+                b = next(inner)
+                return {**b, "image": np.full_like(b["image"], np.nan)}
+
+            get_state, set_state = inner.get_state, inner.set_state
+
+        return It()
+
+    def eval_batches(self, pad_to_multiple=1):
+        return self.task.eval_batches(pad_to_multiple=pad_to_multiple)
+
+
+def test_non_finite_hyper_parameters_are_argument_errors(capsys):
+    for value in ("nan", "inf", "-inf"):
+        with pytest.raises(SystemExit) as e:
+            train.parse_args([f"--lr={value}"])
+        assert e.value.code == 2
+        assert f"--lr {float(value)}: must be a finite number" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--val-fraction nan: must be a finite number"):
+        Config(val_fraction=float("nan"))
+
+
+def test_a_run_with_only_non_finite_steps_fails_without_a_best_checkpoint(data_dir, tmp_path):
+    from hmt_jax.data import make_task
+    from hmt_jax.train_lib import NonFiniteLossError, train_fold
+
+    config, _ = train.parse_args(_args(data_dir))
+    task = _NaNImages(make_task(config, workdir=tmp_path))
+    with pytest.raises(NonFiniteLossError, match=r"every training step was non-finite \(6"):
+        train_fold(config, tmp_path / "run", task)
+    assert _steps(tmp_path / "run" / "best") == []
+    assert [r["skipped_nonfinite"] for r in _rows(tmp_path / "run")] == [3, 3]
+
+
+# --------------------------------------------------------------------------- the workdir
+
+HOLD_LOCK = r"""
+import sys
+sys.path.insert(0, sys.argv[1])
+from hmt_jax.workdir import WorkdirLock
+lock = WorkdirLock(sys.argv[2]).acquire()
+print("locked", flush=True)
+sys.stdin.read()
+"""
+
+
+def test_second_run_on_a_workdir_is_refused_naming_the_holder(tmp_path):
+    from hmt_jax.train_lib import train_and_evaluate
+
+    workdir = tmp_path / "run"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLD_LOCK, str(REPO), str(workdir)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(WorkdirBusyError, match=f"in use by process {holder.pid} on "):
+            train_and_evaluate(Config(preset="tiny"), workdir)
+        assert not (workdir / "config.json").exists()  # refused before writing anything
+    finally:
+        holder.communicate("", timeout=60)
+    with WorkdirLock(workdir):  # the holder is gone: the lock is free, no stale file blocks it
+        pass
+
+
+def test_changed_settings_are_refused_naming_the_fields(tmp_path):
+    from hmt_jax.train_lib import train_and_evaluate
+
+    workdir = tmp_path / "run"
+    old = Config.for_dataset("synthetic_grasp", preset="tiny", epochs=2)
+    (workdir / "checkpoints" / "3").mkdir(parents=True)
+    stored = old.to_dict()
+    del stored["use_skips"]  # written before that field existed: its default is assumed
+    (workdir / "config.json").write_text(json.dumps(stored))
+    new = old.replace(epochs=3, lr=5e-4)
+    with pytest.raises(ConfigChangedError) as e:
+        train_and_evaluate(new, workdir)
+    assert "epochs: 2 there, 3 here; lr: 0.001 there, 0.0005 here" in str(e.value)
+    assert "--allow-changed-config" in str(e.value)
+    assert json.loads((workdir / "config.json").read_text()) == stored  # untouched
+    assert check_resumable(workdir, new, allow_changed=True) == [
+        "epochs: 2 there, 3 here",
+        "lr: 0.001 there, 0.0005 here",
+    ]
+    # Where data lives, workers, checkpoint cadence, the fold trained: the same run.
+    same = old.replace(num_workers=2, data_dir="/elsewhere", checkpoint_every_steps=5)
+    assert check_resumable(workdir, same) == []
+    # No training state yet (the first command failed before a checkpoint): nothing to resume.
+    shutil.rmtree(workdir / "checkpoints")
+    assert check_resumable(workdir, new) == []
+    assert config_differences({"preset": "tiny"}, {"preset": "small"}) == [
+        "preset: 'tiny' there, 'small' here"
+    ]
+
+
+def test_resume_drops_metrics_rows_after_the_checkpoint_and_cut_lines(tmp_path, capsys):
+    rows = [{"epoch": 1, "step": 3}, {"epoch": 2, "step": 6}]
+    path = tmp_path / "metrics.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"epoch": 3, "st')
+    assert truncate_metrics(tmp_path, 3) == 2
+    assert _rows(tmp_path) == rows[:1]
+    assert "dropped 2 row(s) after step 3" in capsys.readouterr().err
+    assert truncate_metrics(tmp_path, 3) == 0
+
+
+# --------------------------------------------------------------------------- early errors
+
+
+def test_bad_flags_fail_before_the_dataset_is_built(capsys):
+    from hmt_jax.config import PRESETS, SCAN_IMPLS
+    from hmt_jax.models.hmt import PRESETS as MODEL_PRESETS
+    from hmt_jax.ops import IMPLS
+
+    assert set(SCAN_IMPLS) == {"auto", *IMPLS} and PRESETS == MODEL_PRESETS
+    for argv, needle in (
+        (["--scan-impl", "nonsense"], "argument --scan-impl: invalid choice: 'nonsense'"),
+        (["--max-steps-per-epoch", "-1"], "--max-steps-per-epoch -1: must be >= 0"),
+        (["--checkpoint-every-steps", "-2"], "--checkpoint-every-steps -2: must be >= 0"),
+    ):
+        with pytest.raises(SystemExit) as e:
+            train.parse_args(argv)
+        assert e.value.code == 2 and needle in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--scan-impl 'nonsense': choose from"):
+        Config(scan_impl="nonsense")
+
+
+def test_evaluate_a_missing_folder_creates_nothing(tmp_path, capsys):
+    from hmt_jax.evaluate_lib import evaluate as evaluate_run
+    from hmt_jax.evaluate_lib import load_model
+
+    missing = tmp_path / "nowhere"
+    with pytest.raises(FileNotFoundError, match="no such run folder or checkpoint"):
+        evaluate_run(missing)
+    with pytest.raises(FileNotFoundError, match="no such checkpoint folder"):
+        load_model(missing / "best")
+    assert cli.run(evaluate.main, ["--workdir", str(missing)], prog="evaluate.py") == 2
+    assert capsys.readouterr().err == (
+        f"evaluate.py: error: {missing}: no such run folder or checkpoint\n"
+    )
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_export_cli_one_line_for_a_missing_checkpoint(tmp_path, capsys):
+    from hmt_jax import export
+
+    argv = ["--checkpoint", str(tmp_path / "none"), "--out", str(tmp_path / "m.hmt")]
+    assert cli.run(export.main, argv, prog="python -m hmt_jax.export") == 2
+    err = capsys.readouterr().err
+    assert (
+        err == f"python -m hmt_jax.export: error: {tmp_path / 'none'}: no such checkpoint folder\n"
+    )
+    assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------- the CLI
+
+
+def _raises(exc):
+    def main(argv):
+        raise exc
+
+    return main
+
+
+@pytest.mark.parametrize(
+    "exc, status",
+    [
+        (ValueError("--thing 3: must be even"), 2),
+        (FileNotFoundError("/data/x: no such file"), 2),
+        (ConfigChangedError("W holds a run with other settings"), 2),
+        (OSError(errno.ENOSPC, "No space left on device", "/full/f"), 1),
+        (CheckpointSaveError("saving checkpoint step 2 ... failed"), 1),
+        (KeyboardInterrupt(), 130),
+    ],
+)
+def test_cli_user_errors_are_one_line(exc, status, capsys):
+    assert cli.run(_raises(exc), [], prog="prog") == status
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("prog: error: ") and "Traceback" not in err
+    assert (str(exc) or "interrupted") in err
+
+
+def test_cli_debug_shows_the_traceback_and_bugs_keep_it(capsys):
+    assert cli.run(_raises(ValueError("bad")), ["--debug"], prog="prog") == 2
+    err = capsys.readouterr().err
+    assert "Traceback" in err and err.endswith("prog: error: bad\n")
+    assert cli.run(_raises(ZeroDivisionError("a bug")), [], prog="prog") == 1
+    assert "Traceback" in capsys.readouterr().err  # not ours to summarise
+    # orbax's own log of a failed background save is hidden: the run's error says it once.
+    hide = cli._HideOrbaxErrors()
+    orbax_file = str(Path(ocp.__file__).parent / "checkpoint_manager.py")
+    record = logging.LogRecord("absl", logging.ERROR, orbax_file, 1, "save failed", (), None)
+    assert not hide.filter(record)
+    record.levelno, record.pathname = logging.WARNING, orbax_file
+    assert hide.filter(record)
+    record.levelno, record.pathname = logging.ERROR, __file__
+    assert hide.filter(record)
+
+
+def test_train_cli_missing_manual_dir_is_one_message(tmp_path):
+    missing = tmp_path / "cornell"
+    proc = subprocess.run(
+        [sys.executable, "train.py", "--dataset", "cornell", "--manual-dir", str(missing)]
+        + ["--preset", "tiny", "--workdir", str(tmp_path / "run")],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert f"train.py: error: cornell: manual dir {missing} does not exist" in proc.stderr
+    assert proc.stderr.count("Download the Cornell grasping dataset") == 1
