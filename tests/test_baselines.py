@@ -17,6 +17,7 @@ from hmt_jax.models.grconvnet import (
     conv_transpose,
     conv_transpose_reference,
     num_params,
+    xavier,
 )
 
 
@@ -115,8 +116,9 @@ def test_conv_transpose_matches_lax_conv_transpose(h, w, cin, cout, k, s, p, op)
 
 
 def test_conv_transpose_layer_is_nnx_conv_transpose():
-    # Same parameters drawn in the same order as nnx.ConvTranspose, so old checkpoints and the
-    # torch weight copy (benchmarks/torch_grconvnet.py) carry over; same function in jit.
+    # Same parameters drawn in the same order as nnx.ConvTranspose (with our host-drawn Xavier
+    # init), so old checkpoints and the torch weight copy (benchmarks/torch_grconvnet.py)
+    # carry over; same function in jit.
     k, s, p, op = 4, 2, 1, 1
     ours = ConvTranspose(3, 5, k, stride=s, padding=p, output_padding=op, rngs=nnx.Rngs(3))
     lo, hi = k - 1 - p, k - 1 - p + op
@@ -127,7 +129,7 @@ def test_conv_transpose_layer_is_nnx_conv_transpose():
         strides=(s, s),
         padding=((lo, hi), (lo, hi)),
         transpose_kernel=True,
-        kernel_init=nnx.initializers.xavier_uniform(),
+        kernel_init=xavier,
         rngs=nnx.Rngs(3),
     )
     np.testing.assert_array_equal(ours.kernel[...], theirs.kernel[...])

@@ -18,14 +18,26 @@ interleaved, because XLA on the CPU takes the kernel gradient of the input-dilat
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 from jax import lax
 
-from hmt_jax.models.conv import BatchNorm
+from hmt_jax.models.common import TorchStateDict, assign, load_conv, sample_uniform
+from hmt_jax.models.conv import BatchNorm, load_torch_batch_norm
 
-xavier = nnx.initializers.xavier_uniform()
+
+def xavier(key, shape, dtype=jnp.float32):
+    """Xavier-uniform, U(+-sqrt(6 / (fan_in + fan_out))) as torch's ``xavier_uniform_`` and
+    ``nnx.initializers.xavier_uniform()`` for kernels (kh, kw, a, b), fans a*kh*kw and
+    b*kh*kw. Drawn on the host (``hmt_jax.models.common``: jax.random would compile once per
+    kernel shape, ~25 s for this network on a loaded 2-core machine)."""
+    rf = math.prod(shape[:-2])
+    bound = math.sqrt(6.0 / (rf * (shape[-2] + shape[-1])))
+    return jnp.asarray(sample_uniform(key, shape, -bound, bound), dtype)
 
 
 def _conv(cin, cout, k, *, stride=1, padding=0, dilation=1, rngs):
@@ -142,13 +154,18 @@ class ResidualBlock(nnx.Module):
 class GRConvNet(nnx.Module):
     """grconvnet3: 9x9 conv, two stride-2 4x4 convs (BN+ReLU), five residual blocks, three
     transposed convs back to full size, and four 2x2 heads with dropout (p=0.1, the
-    reference's training default). At 224 px: 224 -> 112 -> 56 -> 113 -> 225 -> 224."""
+    reference's training default; 0 turns it off). At 224 px: 224 -> 112 -> 56 -> 113 -> 225
+    -> 224 (any H, W divisible by 4 keep their size).
+
+    As the reference's four ``nn.Dropout`` layers, each head sees its own dropout mask in
+    train mode. ``load_torch_grconvnet`` imports the reference's ``state_dict``."""
 
     def __init__(
         self, in_channels: int = 4, channel_size: int = 32, dropout: float = 0.1, *, rngs: nnx.Rngs
     ):
         c = channel_size
         self.in_channels = in_channels
+        self.channel_size = channel_size
         self.conv1 = _conv(in_channels, c, 9, padding=4, rngs=rngs)
         self.bn1 = BatchNorm(c)
         self.conv2 = _conv(c, 2 * c, 4, stride=2, padding=1, rngs=rngs)
@@ -176,7 +193,24 @@ class GRConvNet(nnx.Module):
         x = jax.nn.relu(self.bn4(self.conv4(x)))
         x = jax.nn.relu(self.bn5(self.conv5(x)))
         x = self.conv6(x)
-        return self.heads(self.dropout(x))
+        return self._heads(x)
+
+    def _heads(self, x: jax.Array) -> jax.Array:
+        d = self.dropout
+        if d.deterministic or d.rate == 0:
+            return self.heads(x)
+        # Four independent masks, head k reading only its own copy: a grouped convolution
+        # (group k: input channels k*C..(k+1)*C -> output k) with the heads' own kernel.
+        xs = jnp.concatenate([d(x) for _ in range(4)], axis=-1)
+        y = lax.conv_general_dilated(
+            xs,
+            self.heads.kernel[...],
+            (1, 1),
+            "VALID",
+            dimension_numbers=_DN,
+            feature_group_count=4,
+        )
+        return y + self.heads.bias[...]
 
 
 class GGCNN2(nnx.Module):
@@ -211,12 +245,110 @@ class GGCNN2(nnx.Module):
         return self.heads(x)
 
 
-def build_baseline(name: str, in_channels: int, *, rngs: nnx.Rngs) -> nnx.Module:
+def build_baseline(
+    name: str,
+    in_channels: int,
+    *,
+    channel_size: int | None = None,
+    dropout: float | None = None,
+    rngs: nnx.Rngs,
+) -> nnx.Module:
+    """``channel_size`` and ``dropout``: GR-ConvNet's (None: 32 and 0.1); not for GG-CNN2."""
     if name == "grconvnet":
-        return GRConvNet(in_channels, rngs=rngs)
+        return GRConvNet(
+            in_channels,
+            32 if channel_size is None else channel_size,
+            0.1 if dropout is None else dropout,
+            rngs=rngs,
+        )
+    if channel_size is not None or dropout is not None:
+        raise ValueError(f"channel_size and dropout apply to grconvnet only, not {name!r}")
     if name == "ggcnn2":
         return GGCNN2(in_channels, rngs=rngs)
     raise ValueError(f"unknown baseline {name!r}; choose grconvnet or ggcnn2")
+
+
+# --- torch state_dict import --------------------------------------------------------------
+
+HEADS = ("pos", "cos", "sin", "width")
+
+
+def load_torch_conv_transpose(layer: ConvTranspose, sd: TorchStateDict, prefix: str) -> None:
+    """torch ConvTranspose2d weight (in, out, kh, kw) -> our kernel (kh, kw, out, in), the
+    forward convolution's kernel that ``transpose_kernel=True`` flips itself; bias (out,)."""
+    k, _, cout, cin = layer.kernel[...].shape
+    w = sd.take(prefix + "weight", (cin, cout, k, k))
+    assign(layer.kernel, jnp.transpose(jnp.asarray(w), (2, 3, 1, 0)))
+    assign(layer.bias, sd.take(prefix + "bias", (cout,)))
+
+
+def load_torch_grconvnet(model: GRConvNet, state_dict, prefix: str = "") -> None:
+    """Loads the reference's ``GenerativeResnet`` (``inference/models/grconvnet3.py``)
+    ``state_dict``: conv1..conv3 / bn1..bn3, res1..res5 (conv1, bn1, conv2, bn2), conv4..conv6
+    (ConvTranspose2d) / bn4, bn5, and the four heads ``{pos,cos,sin,width}_output`` (Conv2d
+    C -> 1, 2x2), which become our one 4-channel head. Values: torch tensors or arrays.
+    Missing or unexpected keys and shape mismatches raise, naming the key."""
+    sd, owned = TorchStateDict.wrap(state_dict)
+    p = prefix
+    for i in (1, 2, 3):
+        load_conv(getattr(model, f"conv{i}"), sd, f"{p}conv{i}.")
+        load_torch_batch_norm(getattr(model, f"bn{i}"), sd, f"{p}bn{i}.")
+    for i, block in enumerate(model.res, 1):
+        load_conv(block.conv1, sd, f"{p}res{i}.conv1.")
+        load_torch_batch_norm(block.bn1, sd, f"{p}res{i}.bn1.")
+        load_conv(block.conv2, sd, f"{p}res{i}.conv2.")
+        load_torch_batch_norm(block.bn2, sd, f"{p}res{i}.bn2.")
+    for i in (4, 5, 6):
+        load_torch_conv_transpose(getattr(model, f"conv{i}"), sd, f"{p}conv{i}.")
+    load_torch_batch_norm(model.bn4, sd, f"{p}bn4.")
+    load_torch_batch_norm(model.bn5, sd, f"{p}bn5.")
+    c = model.channel_size
+    w = [jnp.asarray(sd.take(f"{p}{h}_output.weight", (1, c, 2, 2))) for h in HEADS]
+    b = [jnp.asarray(sd.take(f"{p}{h}_output.bias", (1,))) for h in HEADS]
+    assign(model.heads.kernel, jnp.transpose(jnp.concatenate(w), (2, 3, 1, 0)))
+    assign(model.heads.bias, jnp.concatenate(b))
+    if owned:
+        sd.finish()
+
+
+def grconvnet_torch_state_dict(model: GRConvNet) -> dict[str, np.ndarray]:
+    """The inverse of :func:`load_torch_grconvnet`: our weights as the reference's
+    ``state_dict`` (numpy, torch layouts; ``num_batches_tracked`` 0), e.g. to write a fine-tuned
+    network as a weights file (``hmt_jax.weights.write_weights``) or load it into torch."""
+
+    def arr(v):
+        return np.asarray(v[...], np.float32)
+
+    sd: dict[str, np.ndarray] = {}
+
+    def conv(prefix, layer):
+        # Conv (kh, kw, in, out) -> (out, in, kh, kw); ConvTranspose (k, k, out, in) -> torch's
+        # (in, out, k, k): the same axis permutation.
+        sd[prefix + "weight"] = arr(layer.kernel).transpose(3, 2, 0, 1)
+        sd[prefix + "bias"] = arr(layer.bias)
+
+    def bn(prefix, layer):
+        sd[prefix + "weight"], sd[prefix + "bias"] = arr(layer.scale), arr(layer.bias)
+        sd[prefix + "running_mean"], sd[prefix + "running_var"] = arr(layer.mean), arr(layer.var)
+        sd[prefix + "num_batches_tracked"] = np.zeros((), np.int64)
+
+    for i in (1, 2, 3):
+        conv(f"conv{i}.", getattr(model, f"conv{i}"))
+        bn(f"bn{i}.", getattr(model, f"bn{i}"))
+    for i, block in enumerate(model.res, 1):
+        conv(f"res{i}.conv1.", block.conv1)
+        bn(f"res{i}.bn1.", block.bn1)
+        conv(f"res{i}.conv2.", block.conv2)
+        bn(f"res{i}.bn2.", block.bn2)
+    for i in (4, 5, 6):
+        conv(f"conv{i}.", getattr(model, f"conv{i}"))
+    bn("bn4.", model.bn4)
+    bn("bn5.", model.bn5)
+    kernel, bias = arr(model.heads.kernel), arr(model.heads.bias)  # (2, 2, C, 4), (4,)
+    for k, h in enumerate(HEADS):
+        sd[f"{h}_output.weight"] = kernel[..., k : k + 1].transpose(3, 2, 0, 1)
+        sd[f"{h}_output.bias"] = bias[k : k + 1]
+    return sd
 
 
 def num_params(model: nnx.Module) -> int:

@@ -49,6 +49,7 @@ CHECKERS: dict[str, str] = {
     "ss2d": "hmt_jax.tools.checks_models:check_ss2d",
     "vss_block": "hmt_jax.tools.checks_models:check_vss_block",
     "double_conv": "hmt_jax.tools.checks_models:check_double_conv",
+    "grconvnet_pretrained": "hmt_jax.tools.checks_pretrained:check_grconvnet_pretrained",
 }
 
 
