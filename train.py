@@ -3,6 +3,8 @@
     python train.py                                   # embedded synthetic default, small preset
     python train.py --dataset cornell --manual-dir ~/data/cornell       # 5-fold, paper settings
     python train.py --dataset jacquard --manual-dir ~/data/jacquard --preset paper
+    python train.py --model grconvnet --init-weights grconvnet3_cornell_rgbd_ch16.npz \
+        --width-scale 112 --lr 1e-4                   # fine-tune the authors' GR-ConvNet
 
 The per-dataset defaults are the paper's (``hmt_jax.config.DATASET_DEFAULTS``); every flag
 overrides them. Rerunning the same command resumes from the latest checkpoint in --workdir.
@@ -63,6 +65,19 @@ def parse_args(argv=None) -> tuple[Config, str]:
     p.add_argument("--max-steps-per-epoch", type=int, help="truncate epochs (quick checks)")
     p.add_argument("--checkpoint-every-steps", type=int)
     p.add_argument("--iou-mode", choices=IOU_MODES)
+    p.add_argument(
+        "--init-weights", help="grconvnet: start from a weights file (.npz, hmt_jax.weights)"
+    )
+    p.add_argument("--channel-size", type=int, help="grconvnet width (default 32 or the file's)")
+    p.add_argument(
+        "--dropout", type=float, help="grconvnet head dropout (default 0.1 or the file's)"
+    )
+    p.add_argument(
+        "--width-scale",
+        type=float,
+        help="width targets clip(opening, 0, s) / s and predictions x s (default 150; the "
+        "authors' released GR-ConvNets were trained with 112)",
+    )
     p.add_argument("--workdir", help="run folder (default: runs/<dataset>)")
     args = vars(p.parse_args(argv))
     dataset = args.pop("dataset")

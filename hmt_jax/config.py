@@ -80,6 +80,12 @@ class Config:
     use_transformer: bool = True
     use_mamba: bool = True
     use_skips: bool = True
+    # GR-ConvNet (--model grconvnet only): width and head dropout (None: 32 and 0.1), and a
+    # weights file (hmt_jax.weights) to start training from; train_and_evaluate fills the
+    # first two from the file.
+    channel_size: int | None = None
+    dropout: float | None = None
+    init_weights: str | None = None
     # Optimisation.
     epochs: int = 6
     batch_size: int = 8
@@ -94,6 +100,9 @@ class Config:
     num_grasps: int = 1  # top-k predicted grasps per image (top-1 is the protocol).
     iou_mode: str = "raster"
     iou_threshold: float = 0.25
+    # The network's width output is opening / width_scale px (targets clip to [0, s] first):
+    # ours 150, as the reference's post-processing; its released models trained with 112.
+    width_scale: float = 150.0
     # Checkpoints.
     checkpoint_every_steps: int = 0  # 0: at the end of every epoch only.
     keep_checkpoints: int = 3
@@ -121,6 +130,14 @@ class Config:
         if ablated and self.model != "hmt":
             flags = " ".join(f"--no-{name[4:]}" for name in ablated)
             raise ValueError(f"{flags}: ablations apply to --model hmt only, not {self.model!r}")
+        gr = [
+            f for f in ("channel_size", "dropout", "init_weights") if getattr(self, f) is not None
+        ]
+        if gr and self.model != "grconvnet":
+            flags = " ".join(f"--{f.replace('_', '-')}" for f in gr)
+            raise ValueError(f"{flags}: apply to --model grconvnet only, not {self.model!r}")
+        if self.width_scale <= 0:
+            raise ValueError(f"--width-scale {self.width_scale}: must be > 0")
         if not (self.use_cnn or self.use_transformer or self.use_mamba):
             raise ValueError("--no-cnn --no-transformer --no-mamba: keep at least one branch")
         if self.folds < 1:

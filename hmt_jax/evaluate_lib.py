@@ -51,6 +51,8 @@ def load_model(checkpoint: str | Path, config: Config | None = None):
             use_transformer=saved.use_transformer,
             use_mamba=saved.use_mamba,
             use_skips=saved.use_skips,
+            channel_size=saved.channel_size,
+            dropout=saved.dropout,
         )
     )
     graphdef, state = init_state(config)
@@ -85,7 +87,7 @@ def _figures(model, config, data, n: int, out_dir: Path) -> list[str]:
     fwd = nnx.jit(lambda m, x: m(x))
     for batch in data.eval_batches(pad_to_multiple=config.eval_batch_size):
         pred = np.asarray(fwd(model, batch["image"]))
-        q, angle, width = maps_from_prediction(pred)
+        q, angle, width = maps_from_prediction(pred, config.width_scale)
         from hmt_jax.grasp.postprocess import detect_grasps
 
         det = detect_grasps(q, angle, width, num_peaks=config.num_grasps)
@@ -152,6 +154,7 @@ def evaluate(
                 iou_mode=config.iou_mode,
                 iou_threshold=config.iou_threshold,
                 progress=bar,
+                width_scale=config.width_scale,
             )
         per_fold.append({"fold": fold, "checkpoint": str(ckpt), **result.summary()})
         if latency is None:
@@ -168,6 +171,7 @@ def evaluate(
             "iou_mode": config.iou_mode,
             "iou_threshold": config.iou_threshold,
             "angle_threshold_deg": 30,
+            "width_scale": config.width_scale,
         },
     }
     (out_dir / "eval_report.json").write_text(json.dumps(report, indent=2))

@@ -16,7 +16,7 @@ import jax
 import numpy as np
 
 from hmt_jax.grasp.match import match_grasps
-from hmt_jax.grasp.postprocess import post_process
+from hmt_jax.grasp.postprocess import WIDTH_SCALE, post_process
 from hmt_jax.grasp_jax import detect_grasps_exact
 
 
@@ -45,10 +45,12 @@ class EvalResult:
         }
 
 
-def maps_from_prediction(pred: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def maps_from_prediction(
+    pred: np.ndarray, width_scale: float = WIDTH_SCALE
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """pred: (B, H, W, 4) network output [pos, cos, sin, width] -> smoothed q, angle, width."""
     raw = np.moveaxis(np.asarray(pred, np.float32), -1, 1)  # (B, 4, H, W)
-    return post_process(raw)
+    return post_process(raw, width_scale)
 
 
 def score_predictions(
@@ -59,12 +61,15 @@ def score_predictions(
     num_grasps: int = 1,
     iou_mode: str = "raster",
     iou_threshold: float = 0.25,
+    width_scale: float = WIDTH_SCALE,
 ):
-    """pred (B, H, W, 4), gt_points (B, M, 4, 2), gt_count (B,) -> (success, max_iou, grasps)."""
+    """pred (B, H, W, 4), gt_points (B, M, 4, 2), gt_count (B,) -> (success, max_iou, grasps).
+
+    ``width_scale``: gripper opening in px = width output x this (the reference's 150)."""
     # Equal to post_process + detect_grasps of the reference, computed without smoothing the
     # whole angle and width maps (docs/evaluation.md, "Fast evaluation").
     raw = np.moveaxis(np.asarray(pred, np.float32), -1, 1)  # (B, 4, H, W)
-    grasps = detect_grasps_exact(raw, num_grasps)  # (B, k, 5)
+    grasps = detect_grasps_exact(raw, num_grasps, width_scale=width_scale)  # (B, k, 5)
     det_count = np.sum(~np.isnan(grasps[..., 0]), axis=-1)
     max_iou, success = match_grasps(
         grasps, det_count, gt_points, gt_count, threshold=iou_threshold, mode=iou_mode
@@ -80,6 +85,7 @@ def evaluate_batches(
     iou_mode: str = "raster",
     iou_threshold: float = 0.25,
     progress=None,
+    width_scale: float = WIDTH_SCALE,
 ) -> EvalResult:
     """Runs ``predict_fn`` (image batch -> (B, H, W, 4)) over eval batches and scores them.
 
@@ -100,6 +106,7 @@ def evaluate_batches(
             num_grasps=num_grasps,
             iou_mode=iou_mode,
             iou_threshold=iou_threshold,
+            width_scale=width_scale,
         )
         succ.append(s)
         ious.append(m)

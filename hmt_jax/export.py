@@ -2,6 +2,8 @@
 
     python -m hmt_jax.export --checkpoint runs/synthetic_grasp/best --out model.hmt
     python -m hmt_jax.export --checkpoint runs/synthetic_grasp/best --out model.onnx
+    python -m hmt_jax.export --weights grconvnet3_cornell_rgbd_ch16.npz --width-scale 112 \
+        --out grconvnet_cornell.hmt
 
 The format follows the suffix of ``--out`` (``.onnx``: ONNX through jax2onnx, see
 ``hmt_jax.export_onnx``; anything else: ``.hmt``), or ``--format``.
@@ -45,8 +47,13 @@ def normalisation_info(modality: str) -> dict:
     }
 
 
-def inference_fn(model, num_grasps: int = 1, scan_impl: str | None = None):
+def inference_fn(
+    model, num_grasps: int = 1, scan_impl: str | None = None, width_scale: float = 150.0
+):
     """model (eval mode) -> pure function image -> dict of maps and grasps (see module doc).
+
+    ``width_scale``: the factor the network's width output is multiplied by to give the
+    opening in px (``Config.width_scale``: the scale it was trained with).
 
     ``scan_impl`` (a ``hmt_jax.ops.IMPLS`` name) replaces the model's selective-scan
     implementation in the traced copy only; every impl computes the same recurrence, and the
@@ -65,7 +72,7 @@ def inference_fn(model, num_grasps: int = 1, scan_impl: str | None = None):
                 if hasattr(module, "scan_impl"):
                     module.scan_impl = scan_impl
         pred = m(image)  # (B, S, S, 4)
-        q, angle, width = grasp_jax.post_process(pred)
+        q, angle, width = grasp_jax.post_process(pred, width_scale)
         grasps = grasp_jax.detect_grasps(q, angle, width, num_peaks=num_grasps)
         return {
             "q": q,
@@ -90,6 +97,7 @@ def model_meta(config, num_grasps: int, batch: str) -> dict:
         "num_grasps": num_grasps,
         "model": config.model,
         "preset": config.preset,
+        "width_scale": getattr(config, "width_scale", 150.0),
         "normalisation": normalisation_info(config.modality),
         "outputs": {
             "q": f"({batch},S,S)",
@@ -159,7 +167,8 @@ def export_model(
         checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in scan_native.TARGETS]
         meta_scan["native_kernel_abi"] = scan_native.KERNEL_ABI
     model.eval()
-    fn = jax.jit(inference_fn(model, num_grasps, scan_impl=impl))
+    width_scale = getattr(config, "width_scale", 150.0)
+    fn = jax.jit(inference_fn(model, num_grasps, scan_impl=impl, width_scale=width_scale))
     (b,) = jax.export.symbolic_shape("b")
     spec = jax.ShapeDtypeStruct(
         (b, config.image_size, config.image_size, config.in_channels), jnp.float32
@@ -234,7 +243,16 @@ def load_exported(path: str | Path):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--checkpoint", required=True, help="checkpoint folder, e.g. RUN/best")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", help="checkpoint folder, e.g. RUN/best")
+    src.add_argument("--weights", help="a pretrained weights file (.npz, hmt_jax.weights)")
+    p.add_argument("--model", default="grconvnet", help="--weights: the network it holds")
+    p.add_argument(
+        "--width-scale",
+        type=float,
+        help="opening px = width output x this, the scale the network was trained with "
+        "(ours 150; the authors' released GR-ConvNets 112); recorded in the export",
+    )
     p.add_argument("--out", required=True, help="output file: .hmt (jax.export) or .onnx")
     p.add_argument(
         "--format", choices=("hmt", "onnx"), help="default: onnx for a .onnx --out, else hmt"
@@ -257,7 +275,19 @@ def main(argv=None) -> int:
     fmt = args.format or ("onnx" if Path(args.out).suffix.lower() == ".onnx" else "hmt")
     from hmt_jax.evaluate_lib import load_model
 
-    model, config = load_model(args.checkpoint)
+    if args.weights:
+        from hmt_jax.weights import WeightsFileError, load_weights_model
+
+        try:
+            model, config, _ = load_weights_model(
+                args.weights, args.model, width_scale=args.width_scale
+            )
+        except WeightsFileError as e:
+            p.error(str(e))
+    else:
+        model, config = load_model(args.checkpoint)
+        if args.width_scale is not None:
+            config = config.replace(width_scale=args.width_scale)
     if fmt == "onnx":
         from hmt_jax.export_onnx import DEFAULT_SCAN_IMPL, export_onnx
 

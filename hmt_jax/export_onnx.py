@@ -120,7 +120,8 @@ def convert(model, config, num_grasps: int = 1, batch: int = 1, scan_impl=DEFAUL
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
     model.eval()
-    infer = inference_fn(model, num_grasps, scan_impl=scan_impl)
+    width_scale = getattr(config, "width_scale", 150.0)
+    infer = inference_fn(model, num_grasps, scan_impl=scan_impl, width_scale=width_scale)
 
     def fn(image):
         out = infer(image)

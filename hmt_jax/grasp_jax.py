@@ -95,17 +95,18 @@ def gaussian_filter_reference(img: jax.Array, sigma: float) -> jax.Array:
     return out
 
 
-def post_process(pred: jax.Array):
+def post_process(pred: jax.Array, width_scale: float = WIDTH_SCALE):
     """pred (B, H, W, 4) network output [pos, cos, sin, width] -> q, angle, width (B, H, W).
 
-    float16/bfloat16 outputs are widened to float32 first, as the numpy evaluator does.
+    float16/bfloat16 outputs are widened to float32 first, as the numpy evaluator does; the
+    width map is the width output times ``width_scale`` (px), smoothed.
     """
     if pred.ndim != 4 or pred.shape[-1] != 4:
         raise ValueError(f"pred must have shape (B, H, W, 4), got {pred.shape}")
     pred = pred.astype(jnp.float32)
     q = gaussian_filter(pred[..., 0], 2.0)
     angle = gaussian_filter(jnp.arctan2(pred[..., 2], pred[..., 1]) / 2.0, 2.0)
-    width = gaussian_filter(pred[..., 3] * WIDTH_SCALE, 1.0)
+    width = gaussian_filter(pred[..., 3] * width_scale, 1.0)
     return q, angle, width
 
 
@@ -294,16 +295,20 @@ def _approx_quality(pos: np.ndarray):
     return np.asarray(q), np.asarray(maybe), np.asarray(eps).astype(np.float64)
 
 
-def detect_grasps_exact(raw, num_peaks: int = 1, *, stats: dict | None = None) -> np.ndarray:
+def detect_grasps_exact(
+    raw, num_peaks: int = 1, *, stats: dict | None = None, width_scale: float = WIDTH_SCALE
+) -> np.ndarray:
     """raw (N, 4, H, W) network output -> (N, num_peaks, 5) float64, equal to
-    ``postprocess.detect_grasps(*postprocess.post_process(raw), num_peaks)``.
+    ``postprocess.detect_grasps(*postprocess.post_process(raw, width_scale), num_peaks)``.
 
     q in float32 by :func:`quality_candidates`; peaks certified against its error bound and
     recomputed with scipy for the rare images a float32 q cannot decide; angle and width
     computed exactly at the peaks only (``hmt_jax.grasp.fast``). ``stats`` (a dict, optional)
     receives the counts of images decided by the bound and recomputed.
     """
-    return fast.detect_grasps_raw(raw, num_peaks, approx=_approx_quality, stats=stats)
+    return fast.detect_grasps_raw(
+        raw, num_peaks, approx=_approx_quality, stats=stats, width_scale=width_scale
+    )
 
 
 __all__ = [

@@ -3,6 +3,8 @@
     from hmt_jax.predict import GraspPredictor, CameraModel
     predictor = GraspPredictor.from_export("model.hmt")       # or .from_checkpoint("RUN/best")
     predictor = GraspPredictor.from_onnx("model.onnx")        # onnxruntime, no jax needed
+    predictor = GraspPredictor.from_weights("grconvnet3_cornell_rgbd_ch16.npz",
+                                            model="grconvnet", width_scale=112.0)
     grasps = predictor.predict(rgb=rgb, depth=depth)            # pixels of the input image
     cam = CameraModel(fx=615.0, fy=615.0, cx=320.0, cy=240.0, cam_to_base=T)  # T: (4, 4)
     g = predictor.to_robot(grasps, depth, cam)[0]               # best grasp, robot frame
@@ -105,13 +107,52 @@ class GraspPredictor:
         from hmt_jax.export import inference_fn, normalisation_info
 
         model, config = load_model(path)
-        fn = jax.jit(inference_fn(model, num_grasps))
+        fn = jax.jit(inference_fn(model, num_grasps, width_scale=config.width_scale))
         meta = {
             "image_size": config.image_size,
             "in_channels": config.in_channels,
             "modality": config.modality,
             "num_grasps": num_grasps,
             "normalisation": normalisation_info(config.modality),
+            "width_scale": config.width_scale,
+        }
+        return cls(lambda x: {k: np.asarray(v) for k, v in fn(x).items()}, meta)
+
+    @classmethod
+    def from_weights(
+        cls,
+        path: str | Path,
+        model: str = "grconvnet",
+        width_scale: float = 150.0,
+        num_grasps: int = 1,
+        image_size: int = 224,
+    ) -> GraspPredictor:
+        """From a pretrained weights file (``hmt_jax.weights``, e.g. the authors' GR-ConvNet
+        of ``../shared/models``), no run folder needed.
+
+        ``width_scale``: the scale the network's width output was trained with, so that
+        openings come out in true pixels: 112 for the authors' released GR-ConvNets
+        (``clip(width, 0, 112) / 112``); 150 (the default) reproduces the reference's
+        post-processing, which overstates their openings by 150 / 112. ``image_size``: the
+        network's input side (224, what it was trained at; any multiple of 4 runs)."""
+        import jax
+
+        from hmt_jax.export import inference_fn, normalisation_info
+        from hmt_jax.weights import load_weights_model
+
+        net, config, _ = load_weights_model(
+            path, model, width_scale=width_scale, image_size=image_size
+        )
+        fn = jax.jit(inference_fn(net, num_grasps, width_scale=config.width_scale))
+        meta = {
+            "image_size": config.image_size,
+            "in_channels": config.in_channels,
+            "modality": config.modality,
+            "num_grasps": num_grasps,
+            "normalisation": normalisation_info(config.modality),
+            "width_scale": config.width_scale,
+            "model": model,
+            "weights": str(path),
         }
         return cls(lambda x: {k: np.asarray(v) for k, v in fn(x).items()}, meta)
 

@@ -64,7 +64,13 @@ def build_model(config: Config, *, rngs: nnx.Rngs) -> nnx.Module:
         return HMT(mcfg, rngs=rngs)
     from hmt_jax.models.grconvnet import build_baseline
 
-    return build_baseline(config.model, config.in_channels, rngs=rngs)
+    return build_baseline(
+        config.model,
+        config.in_channels,
+        channel_size=getattr(config, "channel_size", None),
+        dropout=getattr(config, "dropout", None),
+        rngs=rngs,
+    )
 
 
 def learning_rate(config: Config, total_steps: int | None = None):
@@ -201,6 +207,7 @@ def _evaluate(predict, state, mesh, data, config: Config) -> EvalResult:
         num_grasps=config.num_grasps,
         iou_mode=config.iou_mode,
         iou_threshold=config.iou_threshold,
+        width_scale=config.width_scale,
     )
 
 
@@ -250,6 +257,10 @@ def train_fold(config: Config, workdir: str | Path, data) -> dict:
     total_steps = steps_per_epoch * config.epochs
 
     graphdef, state = init_state(config, config.seed, total_steps)
+    if config.init_weights:
+        from hmt_jax.weights import init_from_weights
+
+        state = init_from_weights(graphdef, state, config.init_weights)
     state = parallel.replicate(state, mesh)
 
     train_step = jax.jit(make_train_step(graphdef), donate_argnums=0)
@@ -386,6 +397,10 @@ def train_and_evaluate(config: Config, workdir: str | Path) -> dict:
     from hmt_jax.data import make_task
 
     parallel.maybe_initialize_distributed()
+    if config.init_weights:
+        from hmt_jax.weights import resolve_init_weights
+
+        config = resolve_init_weights(config)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     (workdir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))

@@ -123,10 +123,11 @@ def grconvnet_architecture(wf: WeightsFile) -> GRConvNetArch:
     Raises :class:`WeightsFileError` for another architecture (meta class, or keys of
     grconvnet3 missing) or a meta that contradicts the shapes."""
     cls = wf.architecture.get("class")
-    if cls is not None and "grconvnet3" not in str(cls).replace(".", "/"):
+    if cls is not None and "grconvnet3" not in str(cls).lower():
         raise WeightsFileError(
             f"{wf.path}: architecture differs: the file holds {cls!r}, GR-ConvNet weights are "
-            f"{GRCONVNET_CLASS!r} (grconvnet3)"
+            f"{GRCONVNET_CLASS!r} (grconvnet3; a copy of it under another name: convert its "
+            "state_dict)"
         )
     missing = [k for k in GRCONVNET_KEYS if k not in wf.params]
     if missing:
@@ -236,6 +237,36 @@ def model_from_weights(weights: str | Path, model: str = "grconvnet", **expect):
     return grconvnet_from_weights(weights, **expect)
 
 
+def weights_config(arch: GRConvNetArch, **overrides):
+    """The run ``Config`` a weights file is evaluated or exported with: GR-ConvNet of the
+    file's channels, the modality its input channels mean, input side 224 (what the
+    released networks were trained at), then ``overrides`` (Config fields; None ignored;
+    ``dataset`` picks that dataset's defaults)."""
+    from hmt_jax.config import Config
+
+    modality = channels_modality(arch.in_channels)
+    given = overrides.get("modality")
+    if given is not None and given != modality:
+        raise WeightsFileError(
+            f"--modality {given}: the weights take {arch.in_channels} input channels ({modality})"
+        )
+    values = {k: v for k, v in overrides.items() if v is not None and k != "dataset"}
+    values.update(
+        model="grconvnet", modality=modality, channel_size=arch.channel_size, dropout=arch.dropout
+    )
+    values.setdefault("image_size", 224)
+    try:
+        return Config.for_dataset(overrides.get("dataset") or "synthetic_grasp", **values)
+    except ValueError as e:
+        raise WeightsFileError(f"weights of {arch.to_dict()}: {e}") from None
+
+
+def load_weights_model(weights: str | Path, model: str = "grconvnet", **overrides):
+    """-> (network in eval mode, its run ``Config`` (:func:`weights_config`), architecture)."""
+    net, arch = model_from_weights(weights, model)
+    return net, weights_config(arch, **overrides), arch
+
+
 def resolve_init_weights(config):
     """``Config`` with ``init_weights`` -> the same with GR-ConvNet's ``channel_size`` and
     ``dropout`` taken from the file (a ``dropout`` already set is kept), so that the run's
@@ -279,9 +310,11 @@ __all__ = [
     "grconvnet_architecture",
     "grconvnet_from_weights",
     "init_from_weights",
+    "load_weights_model",
     "load_grconvnet_weights",
     "model_from_weights",
     "read_weights",
     "resolve_init_weights",
+    "weights_config",
     "write_weights",
 ]

@@ -136,3 +136,21 @@ def test_float64_and_bad_input():
         fast.detect_grasps_raw(np.zeros((2, 3, 8, 8), np.float32))
     small = np.zeros((2, 4, 30, 30), np.float32)  # no pixel 20 px from every border
     assert np.isnan(fast.detect_grasps_raw(small, 2)).all()
+
+
+@pytest.mark.parametrize("path", ["numpy", "jax"])
+def test_width_scale_is_the_post_processing_factor(fixture, path):
+    # A network trained with widths / 112 (the authors' GR-ConvNets) is post-processed x 112:
+    # the same peaks and angles, openings and jaws of the maps post_process(raw, 112) gives.
+    approx = None if path == "numpy" else grasp_jax._approx_quality
+    raw = fixture["raw"]
+    got = fast.detect_grasps_raw(raw, 3, approx=approx, width_scale=112.0)
+    want = pp.detect_grasps(*pp.post_process(raw, width_scale=112.0), num_peaks=3)
+    np.testing.assert_array_equal(got, want)
+    default = _slow(raw, 3)
+    np.testing.assert_array_equal(got[..., :3], default[..., :3])
+    np.testing.assert_allclose(got[..., 3:], default[..., 3:] * 112 / 150, rtol=1e-6)
+    if path == "jax":
+        np.testing.assert_array_equal(grasp_jax.detect_grasps_exact(raw, 3, width_scale=112.0), got)
+        _, _, w = grasp_jax.post_process(np.moveaxis(raw, 1, -1), 112.0)
+        np.testing.assert_allclose(w, pp.post_process(raw, 112.0)[2], rtol=1e-5, atol=1e-4)

@@ -149,8 +149,11 @@ def train_dataset(
     seed: int = 0,
     num_workers: int = 0,
     num_threads: int | None = None,
+    width_scale: float = 150.0,
 ) -> grain.IterDataset:
     """Shuffled (every epoch), augmented, batched train stream; ``num_epochs=None``: endless.
+
+    ``width_scale``: width targets are ``clip(opening, 0, s) / s`` (``training_targets``).
 
     ``num_workers > 0`` runs the decoding and augmentation in that many processes
     (``mp_prefetch``); its iterator state then records each worker's position.
@@ -160,7 +163,7 @@ def train_dataset(
         .seed(seed)
         .shuffle()
         .repeat(num_epochs)
-        .random_map(TrainTransform(protocol, modality))
+        .random_map(TrainTransform(protocol, modality, width_scale))
         .batch(batch_size, drop_remainder=True)
     )
     # Elements are whole batches here, so a small buffer already keeps every thread busy.
@@ -202,6 +205,7 @@ class GraspTask:
     eval_batch_size: int
     num_workers: int = 0
     num_threads: int | None = None
+    width_scale: float = 150.0  # width targets: clip(opening, 0, s) / s
     split_report: dict = dataclasses.field(default_factory=dict)
     build_summary: dict = dataclasses.field(default_factory=dict)
     # Per record, from the build: "image_id", "object_id", "groups" (see builders.GraspBuilder).
@@ -226,6 +230,7 @@ class GraspTask:
             seed=seed,
             num_workers=self.num_workers,
             num_threads=self.num_threads,
+            width_scale=self.width_scale,
         )
 
     def train_iterator(self, num_epochs: int | None = None, seed: int = 0):
@@ -275,7 +280,8 @@ def make_task(config=None, *, workdir: str | Path | None = None, **overrides) ->
 
     ``config`` is any object with the fields of ``hmt_jax.config.Config`` (dataset,
     dataset_config, data_dir, manual_dir, modality, split, folds, fold, val_fraction,
-    image_size, num_workers, batch_size, eval_batch_size, seed); ``overrides`` replace them.
+    image_size, num_workers, batch_size, eval_batch_size, seed, width_scale); ``overrides``
+    replace them.
     """
     fields = dict(
         dataset="synthetic_grasp",
@@ -292,6 +298,7 @@ def make_task(config=None, *, workdir: str | Path | None = None, **overrides) ->
         batch_size=8,
         eval_batch_size=8,
         seed=0,
+        width_scale=150.0,
     )
     cfg = {k: getattr(config, k, v) if config is not None else v for k, v in fields.items()}
     cfg.update(overrides)
@@ -329,6 +336,7 @@ def make_task(config=None, *, workdir: str | Path | None = None, **overrides) ->
         batch_size=cfg["batch_size"],
         eval_batch_size=cfg["eval_batch_size"],
         num_workers=cfg["num_workers"],
+        width_scale=cfg["width_scale"],
         split_report=report,
         build_summary=builders.build_summary(builder),
         records={k: list(meta[k]) for k in ("image_id", "object_id", "groups")},

@@ -86,9 +86,10 @@ def smooth_patches_reference(patch, sigma):
     ).reshape(len(patch))
 
 
-def grasp_rows(raw, peaks):
+def grasp_rows(raw, peaks, width_scale: float = WIDTH_SCALE):
     """raw (N, 4, H, W) float32, peaks (N, k, 2) -1 padded -> (N, k, 5) float64 rows
-    [row, col, angle, length, width] equal to ``postprocess.detect_grasps``'s."""
+    [row, col, angle, length, width] equal to ``postprocess.detect_grasps``'s (of maps
+    post-processed with ``width_scale``)."""
     n, k, _ = peaks.shape
     out = np.full((n, k, 5), np.nan)
     i, j = np.nonzero(peaks[..., 0] >= 0)
@@ -98,7 +99,7 @@ def grasp_rows(raw, peaks):
     cos = gather_patches(raw[:, 1], i, r, c, 8)  # (P, 17, 17)
     sin = gather_patches(raw[:, 2], i, r, c, 8)
     angle = smooth_patches(np.arctan2(sin, cos) / 2.0, 2.0)
-    length = smooth_patches(gather_patches(raw[:, 3], i, r, c, 4) * WIDTH_SCALE, 1.0)
+    length = smooth_patches(gather_patches(raw[:, 3], i, r, c, 4) * width_scale, 1.0)
     out[i, j] = np.stack([r, c, angle, length, length / 2], axis=-1)  # jaw = opening / 2
     return out
 
@@ -224,7 +225,9 @@ def _numpy_quality(pos):
     return q, maybe_mask(q, np.zeros(len(q))), eps
 
 
-def detect_grasps_raw(raw, num_peaks=1, *, approx: Approx | None = None, stats=None):
+def detect_grasps_raw(
+    raw, num_peaks=1, *, approx: Approx | None = None, stats=None, width_scale=WIDTH_SCALE
+):
     """raw (N, 4, H, W) network ``[pos, cos, sin, width]`` -> (N, num_peaks, 5) float64, equal
     to ``postprocess.detect_grasps(*postprocess.post_process(raw), num_peaks)``.
 
@@ -233,6 +236,7 @@ def detect_grasps_raw(raw, num_peaks=1, *, approx: Approx | None = None, stats=N
         None: scipy's q, eps 0 (numpy only).
       stats: optional dict, filled with ``images``, ``recomputed`` (images done densely, and
         why: ``nonfinite``, ``crowded``, ``close``) and ``points`` (possible maxima).
+      width_scale: the factor the width output is multiplied by (post_process's).
     """
     raw = np.asarray(raw)
     if raw.ndim != 4 or raw.shape[1] != 4:
@@ -240,7 +244,7 @@ def detect_grasps_raw(raw, num_peaks=1, *, approx: Approx | None = None, stats=N
     if raw.dtype == np.float64:  # post_process keeps float64 maps in float64: no shortcut
         from hmt_jax.grasp.postprocess import detect_grasps, post_process
 
-        return detect_grasps(*post_process(raw), num_peaks)
+        return detect_grasps(*post_process(raw, width_scale), num_peaks)
     raw = raw.astype(np.float32, copy=False)
     pos = np.ascontiguousarray(raw[:, 0])  # (N, H, W)
     q, maybe, eps = (approx or _numpy_quality)(pos)
@@ -251,7 +255,7 @@ def detect_grasps_raw(raw, num_peaks=1, *, approx: Approx | None = None, stats=N
     _check_bound(pos, q, np.asarray(eps, np.float64), peaks, redo)
     if stats is not None:
         stats.update(why, images=len(raw), recomputed=len(redo), points=int(maybe.sum()))
-    return grasp_rows(raw, peaks)
+    return grasp_rows(raw, peaks, width_scale)
 
 
 __all__ = [

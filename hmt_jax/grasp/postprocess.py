@@ -48,11 +48,12 @@ def _smooth(x, sigma):
     return ndimage.gaussian_filter(x, (0.0, sigma, sigma), mode="nearest", truncate=4.0)
 
 
-def post_process(raw):
+def post_process(raw, width_scale: float = WIDTH_SCALE):
     """raw (N, 4, H, W) network ``[pos, cos, sin, width]`` -> q, angle, width, each (N, H, W).
 
     float16 input is widened to float32 first (as skimage does); the results are float32.
-    angle = atan2(sin, cos) / 2 (sigma 2), q (sigma 2), width * 150 (sigma 1).
+    angle = atan2(sin, cos) / 2 (sigma 2), q (sigma 2), width * width_scale (sigma 1; the
+    reference's 150 by default).
     """
     raw = np.asarray(raw)
     if raw.ndim != 4 or raw.shape[1] != 4:
@@ -60,7 +61,7 @@ def post_process(raw):
     raw = raw.astype(np.float32) if raw.dtype != np.float64 else raw
     q = raw[:, 0]
     ang = np.arctan2(raw[:, 2], raw[:, 1]) / 2.0
-    width = raw[:, 3] * WIDTH_SCALE
+    width = raw[:, 3] * width_scale
     return _smooth(q, 2.0), _smooth(ang, 2.0), _smooth(width, 1.0)
 
 
