@@ -199,18 +199,14 @@ class GRConvNet(nnx.Module):
         d = self.dropout
         if d.deterministic or d.rate == 0:
             return self.heads(x)
-        # Four independent masks, head k reading only its own copy: a grouped convolution
-        # (group k: input channels k*C..(k+1)*C -> output k) with the heads' own kernel.
-        xs = jnp.concatenate([d(x) for _ in range(4)], axis=-1)
-        y = lax.conv_general_dilated(
-            xs,
-            self.heads.kernel[...],
-            (1, 1),
-            "VALID",
-            dimension_numbers=_DN,
-            feature_group_count=4,
-        )
-        return y + self.heads.bias[...]
+        # Four independent masks, head k reading only its own copy: the four copies stacked on
+        # the batch axis through the one 4-channel head, and output k taken from copy k. The
+        # 2x2 head is ~1% of the network's FLOPs, so computing it 4x costs little; a grouped
+        # convolution instead (one group per head) made XLA's CPU train step ~2x slower.
+        b = x.shape[0]
+        y = self.heads(jnp.concatenate([d(x) for _ in range(4)], axis=0))  # (4B, H, W, 4)
+        y = y.reshape((4, b) + y.shape[1:])
+        return jnp.stack([y[k, ..., k] for k in range(4)], axis=-1)
 
 
 class GGCNN2(nnx.Module):
