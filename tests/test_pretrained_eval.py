@@ -97,9 +97,10 @@ def test_evaluate_reference_protocol_flags_equal_the_references(
     out = tmp_path / "out"
     args = ["--weights", str(pretrained), "--model", "grconvnet", "--dataset", "jacquard"]
     args += ["--manual-dir", str(fixture_views), "--protocol", "reference", "--subset", "all"]
-    assert evaluate.main([*args, "--out", str(out)]) == 0
+    assert evaluate.main([*args, "--out", str(out), "--figures", "1"]) == 0
     report = json.loads((out / "eval_report.json").read_text())
     assert report["count"] == 3 and report["protocol"]["name"] == "reference"
+    assert len(report["figures"]) == 1 and (out / "grasp_000.png").stat().st_size > 1000
     assert report["protocol"]["width_scale"] == 150.0
     got = {r["name"]: r for r in report["per_image"]}
     assert sorted(got) == sorted(fx.meta["views"])

@@ -8,6 +8,8 @@ the HMT-Grasp network and its loss.
 - ``hmt``: ``HMTConfig`` (presets paper / small / tiny, ablation switches) and ``HMT``.
 - ``loss``: ``grasp_loss`` / ``grasp_loss_terms`` (smooth L1 on the four maps).
 - ``summary``: ``python -m hmt_jax.models.summary`` (parameters and FLOPs per stage).
+- ``grconvnet``: the baselines ``GRConvNet`` (with the reference's ``state_dict`` import,
+  ``load_torch_grconvnet``; weights files: ``hmt_jax.weights``) and ``GGCNN2``.
 """
 
 from hmt_jax.models.hmt import HMT, PRESETS, HMTConfig
