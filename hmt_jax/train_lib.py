@@ -79,7 +79,13 @@ def build_model(config: Config, *, rngs: nnx.Rngs) -> nnx.Module:
         return HMT(mcfg, rngs=rngs)
     from hmt_jax.models.grconvnet import build_baseline
 
-    return build_baseline(config.model, config.in_channels, rngs=rngs)
+    return build_baseline(
+        config.model,
+        config.in_channels,
+        channel_size=getattr(config, "channel_size", None),
+        dropout=getattr(config, "dropout", None),
+        rngs=rngs,
+    )
 
 
 def learning_rate(config: Config, total_steps: int | None = None):
@@ -223,6 +229,7 @@ def _evaluate(predict, state, mesh, data, config: Config) -> EvalResult:
         num_grasps=config.num_grasps,
         iou_mode=config.iou_mode,
         iou_threshold=config.iou_threshold,
+        width_scale=config.width_scale,
     )
 
 
@@ -283,6 +290,10 @@ def train_fold(config: Config, workdir: str | Path, data, *, on_step=None, stop=
     total_steps = steps_per_epoch * config.epochs
 
     graphdef, state = init_state(config, config.seed, total_steps)
+    if config.init_weights:
+        from hmt_jax.weights import init_from_weights
+
+        state = init_from_weights(graphdef, state, config.init_weights)
     state = parallel.replicate(state, mesh)
 
     train_step = jax.jit(make_train_step(graphdef, config.loss), donate_argnums=0)
@@ -445,6 +456,10 @@ def train_and_evaluate(
     checkpoint (``TrainingInterrupted``). ``on_step``: see ``train_fold``.
     """
     parallel.maybe_initialize_distributed()
+    if config.init_weights:  # the file's channel size and dropout, before comparing settings
+        from hmt_jax.weights import resolve_init_weights
+
+        config = resolve_init_weights(config)
     with (
         claim_workdir(
             workdir, config, allow_changed=allow_changed_config, lock=jax.process_index() == 0
