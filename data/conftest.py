@@ -1,24 +1,13 @@
-"""Fixtures of the builder tests in data/*/ (tests/conftest.py does not reach this folder)."""
+"""Fixtures of the builder tests in data/*/ (the shared ones are in the root conftest.py)."""
 
 from __future__ import annotations
 
-import os
 import shutil
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-# Same location rule as tests/conftest.py: the real samples live beside the repository.
-SHARED = Path(os.environ.get("HMT_SHARED", REPO.parent / "shared"))
-JACQUARD_SAMPLES = SHARED / "data" / "jacquard_samples"
-
-
-@pytest.fixture(scope="session")
-def jacquard_samples() -> Path:
-    if not JACQUARD_SAMPLES.is_dir():
-        pytest.skip(f"real Jacquard samples not found at {JACQUARD_SAMPLES} (../shared absent)")
-    return JACQUARD_SAMPLES
+from hmt_jax.testing import REPO
 
 
 @pytest.fixture

@@ -1,4 +1,12 @@
-"""Checkpoints that survive faults: failed saves, signals, damaged files.
+"""Checkpoints: the run's managers, saving and restoring a training state, loading a model,
+and what keeps them safe from faults (failed saves, signals, damaged files).
+
+A checkpoint step folder holds ``state`` (the nnx state of model and optimiser), ``meta`` (the
+run's config and split sizes, JSON) and, in the run's ``checkpoints/``, ``data``: the input
+iterator's position, one ``process_<k>-of-<n>.json`` per process (grain's orbax handler), so
+each process of a multi-host run resumes its own shard. Orbax's multi-host rules hold: every
+process calls every save and restore; replicated arrays and JSON are written once.
+``load_model`` rebuilds a network from a checkpoint for evaluation, export and prediction.
 
 The training loop (``hmt_jax.train_lib.train_fold``) saves with orbax in the background. This
 module is what keeps that safe:
@@ -116,6 +124,147 @@ def raise_save_errors(*managers) -> None:
                 m.wait_until_finished()  # joins the finished save; raises what it raised
             except Exception as e:  # noqa: BLE001 - whatever stopped the save is reported
                 raise save_error(m, e) from e
+
+
+# --------------------------------------------------------------------------- save / restore
+
+
+def run_managers(workdir: str | Path, keep: int):
+    """-> (latest, best) checkpoint managers of a run folder: the newest ``keep`` full states
+    in ``checkpoints/``, and in ``best/`` the one with the highest validation accuracy."""
+    import orbax.checkpoint as ocp
+
+    workdir = Path(workdir)
+
+    def barriers(name):
+        # Both managers save the same step at an epoch's end; across processes orbax's
+        # barriers are named by step, so without a prefix of their own the two collide.
+        return ocp.options.MultiprocessingOptions(barrier_sync_key_prefix=name)
+
+    latest = ocp.CheckpointManager(
+        (workdir / "checkpoints").absolute(),
+        options=ocp.CheckpointManagerOptions(
+            max_to_keep=keep, create=True, multiprocessing_options=barriers("latest")
+        ),
+    )
+    best = ocp.CheckpointManager(
+        (workdir / "best").absolute(),
+        options=ocp.CheckpointManagerOptions(
+            max_to_keep=1,
+            best_fn=lambda m: m["val_accuracy"],
+            best_mode="max",
+            create=True,
+            multiprocessing_options=barriers("best"),
+        ),
+    )
+    return latest, best
+
+
+def save_state(manager, step, state, metadata, metrics=None, iterator=None) -> None:
+    """Saves ``state`` (and the position of the grain ``iterator``, per process) as ``step``;
+    a save that fails at once (a full disk) raises CheckpointSaveError."""
+    import grain
+    import orbax.checkpoint as ocp
+
+    items = {"state": ocp.args.StandardSave(state), "meta": ocp.args.JsonSave(metadata)}
+    if iterator is not None:
+        items["data"] = grain.checkpoint.CheckpointSave(iterator)
+    finish_saves(manager)  # orbax waits for the previous save anyway: name its failure
+    try:
+        manager.save(step, args=ocp.args.Composite(**items), metrics=metrics)
+    except Exception as e:  # noqa: BLE001 - a save that fails at once (a full disk) stops the run
+        raise save_error(manager, e, step) from e
+
+
+def _iterator_item(manager, step, iterator):
+    """The restore argument for ``iterator``: grain's per-process files, or the one JSON state
+    that checkpoints written before them hold (restored with ``set_state``)."""
+    import grain
+    import jax
+    import orbax.checkpoint as ocp
+
+    name = f"process_{jax.process_index()}-of-{jax.process_count()}.json"
+    if (Path(manager.directory) / str(step) / "data" / name).exists():
+        return grain.checkpoint.CheckpointRestore(iterator), None
+    return ocp.args.JsonRestore(), iterator
+
+
+def restore_state(path_or_manager, abstract_state, step=None, iterator=None):
+    """-> (state, metadata) of ``step`` (default: the newest) from a manager or a checkpoint
+    directory; with ``iterator``, also moves that grain iterator to the saved position."""
+    import orbax.checkpoint as ocp
+
+    if isinstance(path_or_manager, ocp.CheckpointManager):
+        manager = path_or_manager
+    else:
+        manager = ocp.CheckpointManager(
+            Path(path_or_manager).absolute(), options=ocp.CheckpointManagerOptions(create=False)
+        )
+    step = manager.latest_step() if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"no checkpoint in {manager.directory}")
+    items = {"state": ocp.args.StandardRestore(abstract_state), "meta": ocp.args.JsonRestore()}
+    legacy = None
+    if iterator is not None:
+        items["data"], legacy = _iterator_item(manager, step, iterator)
+    restored = manager.restore(step, args=ocp.args.Composite(**items))
+    if legacy is not None:
+        legacy.set_state(restored["data"])
+    return restored["state"], restored["meta"]
+
+
+def load_model(checkpoint: str | Path, config=None):
+    """-> (model in eval mode, config) from a checkpoint dir (a manager dir or a step dir).
+
+    ``config``: a Config to evaluate with; the network's own fields (model, preset, input,
+    ablations, GR-ConvNet width) come from the checkpoint's."""
+    import jax
+    import orbax.checkpoint as ocp
+    from flax import nnx
+
+    from hmt_jax.config import Config
+    from hmt_jax.train_lib import init_state
+
+    checkpoint = Path(checkpoint).absolute()
+    if not checkpoint.is_dir():
+        raise FileNotFoundError(f"{checkpoint}: no such checkpoint folder")
+    if (checkpoint / "meta").is_dir() or (checkpoint / "state").is_dir():
+        manager_dir, step = checkpoint.parent, int(checkpoint.name)
+    else:
+        manager_dir, step = checkpoint, None
+    manager = ocp.CheckpointManager(manager_dir, options=ocp.CheckpointManagerOptions(create=False))
+    step = manager.latest_step() if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"{checkpoint}: no checkpoint found (expected a step folder)")
+    meta = restore_or_explain(
+        manager,
+        step,
+        lambda s: manager.restore(s, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"],
+    )
+    saved = Config(**meta["config"])
+    network = (
+        "model",
+        "preset",
+        "modality",
+        "image_size",
+        "use_cnn",
+        "use_transformer",
+        "use_mamba",
+        "use_skips",
+        "channel_size",
+        "dropout",
+    )
+    if config is not None:
+        saved = config.replace(**{f: getattr(saved, f) for f in network})
+    graphdef, state = init_state(saved)
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
+    restored, _ = restore_or_explain(manager, step, lambda s: restore_state(manager, abstract, s))
+    model, _ = nnx.merge(graphdef, restored)
+    model.eval()
+    return model, saved
+
+
+# --------------------------------------------------------------------------- faults
 
 
 def finish_saves(*managers) -> None:
@@ -262,10 +411,14 @@ __all__ = [
     "discard_after",
     "TrainingInterrupted",
     "finish_saves",
+    "load_model",
     "raise_save_errors",
     "remove_unfinished_saves",
     "restore_newest_intact",
     "restore_or_explain",
+    "restore_state",
+    "run_managers",
+    "save_state",
     "save_error",
     "stop_on_signals",
     "stop_training",

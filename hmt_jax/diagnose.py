@@ -235,8 +235,8 @@ def diagnose(
     docstring. -> the dict written to ``diagnosis.json``."""
     from flax import nnx
 
+    from hmt_jax.checkpoints import load_model
     from hmt_jax.data import make_task
-    from hmt_jax.evaluate_lib import load_model
     from hmt_jax.figures import save_png
 
     path = Path(path)

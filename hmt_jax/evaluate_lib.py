@@ -14,65 +14,15 @@ from pathlib import Path
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 from flax import nnx
 from tqdm.auto import tqdm
 
-from hmt_jax.checkpoints import restore_or_explain
+from hmt_jax.checkpoints import load_model
 from hmt_jax.config import Config
 from hmt_jax.evaluation import aggregate_folds, evaluate_batches, maps_from_prediction
 from hmt_jax.figures import grasp_figure, save_png
 from hmt_jax.files import atomic_write_text
 from hmt_jax.grasp.geometry import grasp_to_points
-
-
-def load_model(checkpoint: str | Path, config: Config | None = None):
-    """-> (model in eval mode, config) from a checkpoint dir (a manager dir or a step dir)."""
-    from hmt_jax.train_lib import init_state, restore_checkpoint
-
-    checkpoint = Path(checkpoint).absolute()
-    if not checkpoint.is_dir():
-        raise FileNotFoundError(f"{checkpoint}: no such checkpoint folder")
-    if (checkpoint / "meta").is_dir() or (checkpoint / "state").is_dir():
-        manager_dir, step = checkpoint.parent, int(checkpoint.name)
-    else:
-        manager_dir, step = checkpoint, None
-    manager = ocp.CheckpointManager(
-        manager_dir, options=ocp.CheckpointManagerOptions(read_only=True, create=False)
-    )
-    step = manager.latest_step() if step is None else step
-    if step is None:
-        raise FileNotFoundError(f"{checkpoint}: no checkpoint found (expected a step folder)")
-    meta = restore_or_explain(
-        manager,
-        step,
-        lambda s: manager.restore(s, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"],
-    )
-    saved = Config(**meta["config"])
-    config = (
-        saved
-        if config is None
-        else config.replace(
-            model=saved.model,
-            preset=saved.preset,
-            modality=saved.modality,
-            image_size=saved.image_size,
-            use_cnn=saved.use_cnn,
-            use_transformer=saved.use_transformer,
-            use_mamba=saved.use_mamba,
-            use_skips=saved.use_skips,
-            channel_size=saved.channel_size,
-            dropout=saved.dropout,
-        )
-    )
-    graphdef, state = init_state(config)
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
-    restored, _, _ = restore_or_explain(
-        manager, step, lambda s: restore_checkpoint(manager, abstract, s, with_data=False)
-    )
-    model, _ = nnx.merge(graphdef, restored)
-    model.eval()
-    return model, config
 
 
 def measure_latency(model, config: Config, repeats: int = 20, warmup: int = 3) -> dict:

@@ -294,7 +294,7 @@ def main(argv=None) -> int:
     )
     args = p.parse_args(argv)
     fmt = args.format or ("onnx" if Path(args.out).suffix.lower() == ".onnx" else "hmt")
-    from hmt_jax.evaluate_lib import load_model
+    from hmt_jax.checkpoints import load_model
 
     if args.weights:
         from hmt_jax.weights import WeightsFileError, load_weights_model

@@ -9,6 +9,7 @@ computes what one device computes on the same global batch (up to summation orde
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 import jax
@@ -17,23 +18,67 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 DATA_AXIS = "data"
 
-# Environment variables that say a multi-process launch is under way.
-_DISTRIBUTED_ENV = ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS")
+# A launch by environment variables (docs/parallel.md): the coordinator's host:port, the
+# number of processes and this one's index. JAX reads the first itself, not the other two.
+_COORDINATOR_ENV = ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS")
 
 
 def maybe_initialize_distributed() -> bool:
     """Calls ``jax.distributed.initialize()`` when the environment describes a multi-host job.
 
-    Covers an explicit coordinator address and the cluster environments JAX detects itself
-    (SLURM with more than one task, Open MPI). Returns whether it initialised.
+    Covers an explicit launch (``JAX_COORDINATOR_ADDRESS`` with ``JAX_NUM_PROCESSES`` and
+    ``JAX_PROCESS_ID``) and the cluster environments JAX detects itself (SLURM with more than
+    one task, Open MPI). Returns whether it initialised (False if already initialised).
     """
-    explicit = any(os.environ.get(k) for k in _DISTRIBUTED_ENV)
+    if jax.distributed.is_initialized():
+        return False
+    explicit = next((os.environ[k] for k in _COORDINATOR_ENV if os.environ.get(k)), None)
     slurm = int(os.environ.get("SLURM_NTASKS", "1")) > 1
     ompi = int(os.environ.get("OMPI_COMM_WORLD_SIZE", "1")) > 1
     if not (explicit or slurm or ompi):
         return False
-    jax.distributed.initialize()
+    kwargs = {}
+    if explicit:
+        kwargs["coordinator_address"] = explicit
+        for key, arg in (("JAX_NUM_PROCESSES", "num_processes"), ("JAX_PROCESS_ID", "process_id")):
+            value = os.environ.get(key)
+            if value is None and not (slurm or ompi):
+                raise ValueError(
+                    f"JAX_COORDINATOR_ADDRESS={explicit} is set but {key} is not: a launch by "
+                    "environment variables needs JAX_NUM_PROCESSES and JAX_PROCESS_ID too"
+                )
+            if value is not None:
+                try:
+                    kwargs[arg] = int(value)
+                except ValueError:
+                    raise ValueError(f"{key}={value!r}: must be an integer") from None
+    jax.distributed.initialize(**kwargs)
     return True
+
+
+def process_shard() -> tuple[int, int]:
+    """(this process's index, the process count): the data shard a process reads."""
+    return jax.process_index(), jax.process_count()
+
+
+def barrier(name: str) -> None:
+    """Waits until every process of a multi-host run has reached ``barrier(name)``."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(f"hmt_jax.{name}")
+
+
+@contextlib.contextmanager
+def primary_first(name: str):
+    """Runs the block on process 0 first, then on the others (e.g. building a dataset once
+    into a shared folder, which the others then only read)."""
+    primary = jax.process_index() == 0
+    if not primary:
+        barrier(name)
+    yield
+    if primary:
+        barrier(name)
 
 
 def make_mesh(devices=None) -> Mesh:

@@ -166,7 +166,7 @@ class GraspPredictor:
     def from_checkpoint(cls, path: str | Path, num_grasps: int = 1) -> GraspPredictor:
         import jax
 
-        from hmt_jax.evaluate_lib import load_model
+        from hmt_jax.checkpoints import load_model
         from hmt_jax.export import inference_fn, normalisation_info
 
         model, config = load_model(path)

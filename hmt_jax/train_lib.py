@@ -24,7 +24,9 @@ import logging
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -40,13 +42,15 @@ from hmt_jax.checkpoints import (
     raise_save_errors,
     remove_unfinished_saves,
     restore_newest_intact,
-    save_error,
+    restore_state,
+    run_managers,
+    save_state,
     stop_on_signals,
     stop_training,
 )
 from hmt_jax.cli import RunError
 from hmt_jax.config import Config
-from hmt_jax.evaluation import EvalResult, aggregate_folds, evaluate_batches
+from hmt_jax.evaluation import EvalResult, aggregate_folds, evaluate_batches, gather_results
 from hmt_jax.files import atomic_write_text
 from hmt_jax.models.loss import grasp_loss_terms
 from hmt_jax.workdir import claim_workdir, truncate_metrics
@@ -155,82 +159,168 @@ def make_predict_fn(graphdef):
     return predict
 
 
-# --------------------------------------------------------------------------- checkpoints
-
-
-def _checkpoint_managers(workdir: Path, config: Config):
-    latest = ocp.CheckpointManager(
-        (workdir / "checkpoints").absolute(),
-        options=ocp.CheckpointManagerOptions(max_to_keep=config.keep_checkpoints, create=True),
-    )
-    best = ocp.CheckpointManager(
-        (workdir / "best").absolute(),
-        options=ocp.CheckpointManagerOptions(
-            max_to_keep=1,
-            best_fn=lambda m: m["val_accuracy"],
-            best_mode="max",
-            create=True,
-        ),
-    )
-    return latest, best
-
-
-def save_model_checkpoint(manager, step, state, metadata, metrics=None, data_state=None):
-    items = {"state": ocp.args.StandardSave(state), "meta": ocp.args.JsonSave(metadata)}
-    if data_state is not None:
-        items["data"] = ocp.args.JsonSave(data_state)
-    finish_saves(manager)  # orbax waits for the previous save anyway: name its failure
-    try:
-        manager.save(step, args=ocp.args.Composite(**items), metrics=metrics)
-    except Exception as e:  # noqa: BLE001 - a save that fails at once (a full disk) stops the run
-        raise save_error(manager, e, step) from e
-
-
-def restore_checkpoint(path_or_manager, abstract_state, step=None, with_data=True):
-    """-> (state, metadata, data_state) from a manager or a checkpoint directory."""
-    if isinstance(path_or_manager, ocp.CheckpointManager):
-        manager = path_or_manager
-    else:
-        manager = ocp.CheckpointManager(
-            Path(path_or_manager).absolute(),
-            options=ocp.CheckpointManagerOptions(read_only=True, create=False),
-        )
-    step = manager.latest_step() if step is None else step
-    if step is None:
-        raise FileNotFoundError(f"no checkpoint in {manager.directory}")
-    items = {"state": ocp.args.StandardRestore(abstract_state), "meta": ocp.args.JsonRestore()}
-    if with_data:
-        items["data"] = ocp.args.JsonRestore()
-    restored = manager.restore(step, args=ocp.args.Composite(**items))
-    return restored["state"], restored["meta"], restored.get("data") if with_data else None
-
-
-# --------------------------------------------------------------------------- training
+# --------------------------------------------------------------------------- one fold
 
 
 @dataclasses.dataclass
 class _Epoch:
+    """Running sums of one epoch's steps (the metrics.jsonl record's train_* fields)."""
+
     loss_sum: float = 0.0
     terms: dict = dataclasses.field(default_factory=dict)
     steps: int = 0
     skipped: int = 0
     images: int = 0
-    seconds: float = 0.0
+    t0: float = dataclasses.field(default_factory=time.perf_counter)
+
+    def add(self, out: dict, images: int) -> bool:
+        """Counts one step's output; -> whether it was finite (else it was skipped)."""
+        self.steps += 1
+        self.images += images
+        if not bool(out["finite"]):
+            self.skipped += 1
+            return False
+        self.loss_sum += float(out["loss"])
+        for k, v in out.items():
+            if k not in ("loss", "finite"):
+                self.terms[k] = self.terms.get(k, 0.0) + float(v)
+        return True
+
+    def record(self) -> dict:
+        good = max(self.steps - self.skipped, 1)
+        return {
+            "train_loss": self.loss_sum / good,
+            **{f"train_{k}": v / good for k, v in self.terms.items()},
+            "skipped_nonfinite": self.skipped,
+            "images_per_s": self.images / max(time.perf_counter() - self.t0, 1e-9),
+        }
 
 
-def _evaluate(predict, state, mesh, data, config: Config) -> EvalResult:
-    def predict_fn(image):
-        return predict(state, parallel.shard_batch({"image": image}, mesh)["image"])
+@dataclasses.dataclass
+class _Fold:
+    """What one fold's training works with; built by :func:`_setup`."""
 
-    return evaluate_batches(
+    config: Config
+    workdir: Path
+    data: Any
+    mesh: Any
+    graphdef: Any
+    train_step: Callable
+    predict: Callable
+    latest: Any  # orbax CheckpointManager of checkpoints/
+    best: Any  # ... of best/
+    metadata: dict
+    steps_per_epoch: int
+    total_steps: int
+    primary: bool  # process 0: the one that writes metrics, figures and reports
+    writer: Any = None  # TensorBoard (primary only)
+
+
+def _setup(config: Config, workdir: Path, data) -> tuple[_Fold, Any]:
+    """-> the fold's fixed parts and a freshly initialised (replicated) state."""
+    mesh = parallel.make_mesh()
+    n_proc = jax.process_count()
+    if config.batch_size % (len(mesh.local_devices) * n_proc):
+        raise ValueError(
+            f"--batch-size {config.batch_size} must be a multiple of the {len(mesh.devices)} "
+            "devices it is sharded over"
+        )
+    steps_per_epoch = data.train_size // config.batch_size
+    if config.max_steps_per_epoch:
+        steps_per_epoch = min(steps_per_epoch, config.max_steps_per_epoch)
+    if steps_per_epoch < 1:
+        raise ValueError(
+            f"training split has {data.train_size} examples, fewer than one batch of "
+            f"{config.batch_size}"
+        )
+    total_steps = steps_per_epoch * config.epochs
+    graphdef, state = init_state(config, config.seed, total_steps)
+    if config.init_weights:
+        from hmt_jax.weights import init_from_weights
+
+        state = init_from_weights(graphdef, state, config.init_weights)
+    primary = jax.process_index() == 0
+    if primary:
+        remove_unfinished_saves(workdir / "checkpoints", workdir / "best")
+    parallel.barrier("train_lib.cleanup")
+    latest, best = run_managers(workdir, config.keep_checkpoints)
+    fold = _Fold(
+        config=config,
+        workdir=workdir,
+        data=data,
+        mesh=mesh,
+        graphdef=graphdef,
+        train_step=jax.jit(make_train_step(graphdef, config.loss), donate_argnums=0),
+        predict=jax.jit(make_predict_fn(graphdef)),
+        latest=latest,
+        best=best,
+        metadata={
+            "config": config.to_dict(),
+            "train_size": data.train_size,
+            "val_size": data.val_size,
+        },
+        steps_per_epoch=steps_per_epoch,
+        total_steps=total_steps,
+        primary=primary,
+    )
+    return fold, parallel.replicate(state, mesh)
+
+
+def _restore_or_init(fold: _Fold, state):
+    """-> (state, step, train iterator): the newest intact checkpoint's, or the fresh state
+    at step 0. Also drops what a resumed run will redo (metrics and checkpoints past the
+    restored step) and opens the TensorBoard writer."""
+    train_iter = fold.data.train_iterator(num_epochs=fold.config.epochs, seed=fold.config.seed)
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
+    restored = restore_newest_intact(
+        fold.latest,
+        lambda s: restore_state(fold.latest, abstract, s, iterator=train_iter),
+        fold.workdir,
+    )
+    step = 0
+    if restored is not None:
+        step, (state, _) = restored
+        state = parallel.replicate(state, fold.mesh)
+        tqdm.write(f"resumed from step {step} in {fold.latest.directory}", file=sys.stderr)
+    if fold.primary:
+        truncate_metrics(fold.workdir, step)
+        from tensorboardX import SummaryWriter
+
+        # Hides the events of a run before this one past the resumed step.
+        fold.writer = SummaryWriter(str(fold.workdir / "tb"), purge_step=step + 1 if step else None)
+    discard_after(step, fold.latest, fold.best)
+    parallel.barrier("train_lib.restored")
+    return state, step, train_iter
+
+
+def _evaluate(fold: _Fold, state) -> EvalResult:
+    """The validation split scored with ``state``; over processes, each scores its shard on
+    its own devices and the results are gathered (every process gets the whole split's)."""
+    config, mesh = fold.config, fold.mesh
+    shard = parallel.process_shard()
+    if shard[1] == 1:
+
+        def predict_fn(image):
+            return fold.predict(state, parallel.shard_batch({"image": image}, mesh)["image"])
+
+        pad = _eval_batch(config, mesh)
+    else:  # shards of unequal length: no collective inside the loop, a local copy of state
+        local = jax.tree.map(lambda x: x.addressable_data(0), state)
+
+        def predict_fn(image):
+            return fold.predict(local, image)
+
+        pad = config.eval_batch_size
+    result = evaluate_batches(
         predict_fn,
         # Every batch padded to the full size: one compiled shape for the whole evaluation.
-        data.eval_batches(pad_to_multiple=_eval_batch(config, mesh)),
+        fold.data.eval_batches(pad_to_multiple=pad, shard=shard),
         num_grasps=config.num_grasps,
         iou_mode=config.iou_mode,
         iou_threshold=config.iou_threshold,
         width_scale=config.width_scale,
     )
+    return gather_results(result, shard)
 
 
 def _eval_batch(config: Config, mesh) -> int:
@@ -261,6 +351,88 @@ def _log_epoch(workdir: Path, writer, record: dict):
         writer.flush()
 
 
+def _end_epoch(fold: _Fold, state, step: int, acc: _Epoch, train_iter, bar) -> dict:
+    """Validation, the metrics record, the latest and (unless every step of the epoch was
+    skipped) the best checkpoint; -> the epoch's report."""
+    epoch = step // fold.steps_per_epoch
+    result = _evaluate(fold, state)
+    record = {
+        "epoch": epoch,
+        "step": step,
+        **acc.record(),
+        "val_accuracy": result.accuracy,
+        "val_correct": int(result.success.sum()),
+        "val_count": result.count,
+    }
+    bar.write(
+        f"epoch {epoch}/{fold.config.epochs}: loss {record['train_loss']:.4f}  "
+        f"val grasp accuracy {100 * result.accuracy:.2f}% "
+        f"({record['val_correct']}/{result.count})"
+        + (f"  skipped {acc.skipped} non-finite steps" if acc.skipped else "")
+    )
+    if fold.primary:
+        _log_epoch(fold.workdir, fold.writer, record)
+    save_state(fold.latest, step, state, fold.metadata, iterator=train_iter)
+    if acc.skipped < acc.steps:  # not the unchanged model of a wholly skipped epoch
+        save_state(fold.best, step, state, fold.metadata, {"val_accuracy": result.accuracy})
+    return {**result.summary(), "epoch": epoch, "step": step}
+
+
+def _train_loop(fold: _Fold, state, step: int, train_iter, *, on_step, stop):
+    """Steps from ``step`` to the end, with the periodic actions (mid-epoch checkpoints,
+    end-of-epoch validation and saves, the non-finite rule, the stop request); -> (state,
+    step, report of the last epoch ended here or None)."""
+    config = fold.config
+    bar = tqdm(
+        total=fold.total_steps,
+        initial=step,
+        desc=f"train {fold.workdir.name}",
+        unit="step",
+        dynamic_ncols=True,
+        disable=not fold.primary,
+    )
+    acc, consecutive_bad, report = _Epoch(), 0, None
+    if stop is not None:
+        stop.armed = True  # a signal now ends the run after its step, with a checkpoint
+    try:
+        while step < fold.total_steps:
+            batch = next(train_iter)
+            batch = {"image": batch["image"], "target": batch["target"]}
+            t0 = time.perf_counter()
+            state, out = fold.train_step(state, parallel.shard_batch(batch, fold.mesh))
+            finite = acc.add(out, config.batch_size)
+            raise_save_errors(fold.latest, fold.best)  # a failed background save stops now
+            step += 1
+            consecutive_bad = 0 if finite else consecutive_bad + 1
+            if consecutive_bad >= config.max_consecutive_nonfinite:
+                raise NonFiniteLossError(
+                    f"{consecutive_bad} consecutive non-finite losses (step {step}); "
+                    f"lower --lr (now {config.lr}) or check the data"
+                )
+            bar.set_postfix(
+                loss=f"{float(out['loss']):.4f}",
+                img_s=f"{config.batch_size / max(time.perf_counter() - t0, 1e-9):.1f}",
+                epoch=f"{math.ceil(step / fold.steps_per_epoch)}/{config.epochs}",
+            )
+            bar.update(1)
+            if step % fold.steps_per_epoch == 0:
+                report = _end_epoch(fold, state, step, acc, train_iter, bar)
+                acc = _Epoch()
+            elif config.checkpoint_every_steps and step % config.checkpoint_every_steps == 0:
+                save_state(fold.latest, step, state, fold.metadata, iterator=train_iter)
+            if on_step is not None:
+                on_step(step, fold.latest)
+            if stop:
+                now = (fold.latest, step, state, fold.metadata)
+                save = functools.partial(save_state, *now, iterator=train_iter)
+                stop_training(stop, step, fold.latest, [fold.best], save)
+    finally:
+        bar.close()
+        if stop is not None:
+            stop.armed = False
+    return state, step, report
+
+
 def train_fold(config: Config, workdir: str | Path, data, *, on_step=None, stop=None) -> dict:
     """Trains one split (``data`` from ``hmt_jax.data.make_task``) and returns its report.
 
@@ -271,177 +443,23 @@ def train_fold(config: Config, workdir: str | Path, data, *, on_step=None, stop=
     """
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    mesh = parallel.make_mesh()
-    n_proc = jax.process_count()
-    if config.batch_size % (len(mesh.local_devices) * n_proc):
-        raise ValueError(
-            f"--batch-size {config.batch_size} must be a multiple of the {len(mesh.devices)} "
-            "devices it is sharded over"
-        )
-
-    steps_per_epoch = data.train_size // config.batch_size
-    if config.max_steps_per_epoch:
-        steps_per_epoch = min(steps_per_epoch, config.max_steps_per_epoch)
-    if steps_per_epoch < 1:
-        raise ValueError(
-            f"training split has {data.train_size} examples, fewer than one batch of "
-            f"{config.batch_size}"
-        )
-    total_steps = steps_per_epoch * config.epochs
-
-    graphdef, state = init_state(config, config.seed, total_steps)
-    if config.init_weights:
-        from hmt_jax.weights import init_from_weights
-
-        state = init_from_weights(graphdef, state, config.init_weights)
-    state = parallel.replicate(state, mesh)
-
-    train_step = jax.jit(make_train_step(graphdef, config.loss), donate_argnums=0)
-    predict = jax.jit(make_predict_fn(graphdef))
-
-    remove_unfinished_saves(workdir / "checkpoints", workdir / "best")
-    latest, best = _checkpoint_managers(workdir, config)
-    metadata = {
-        "config": config.to_dict(),
-        "train_size": data.train_size,
-        "val_size": data.val_size,
-    }
-    start_step, data_state = 0, None
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
-    restored = restore_newest_intact(
-        latest, lambda s: restore_checkpoint(latest, abstract, s), workdir
-    )
-    if restored is not None:
-        start_step, (state, _, data_state) = restored
-        state = parallel.replicate(state, mesh)
-        tqdm.write(f"resumed from step {start_step} in {latest.directory}", file=sys.stderr)
-    truncate_metrics(workdir, start_step)
-    discard_after(start_step, latest, best)
-
-    train_iter = data.train_iterator(num_epochs=config.epochs, seed=config.seed)
-    if data_state is not None:
-        train_iter.set_state(data_state)
-
-    writer = None
-    if jax.process_index() == 0:
-        from tensorboardX import SummaryWriter
-
-        # Hides the events of a run before this one past the resumed step.
-        writer = SummaryWriter(
-            str(workdir / "tb"), purge_step=start_step + 1 if start_step else None
-        )
-
-    consecutive_bad = 0
-    report = None
-    step = start_step
-    bar = tqdm(
-        total=total_steps,
-        initial=start_step,
-        desc=f"train {workdir.name}",
-        unit="step",
-        dynamic_ncols=True,
-        disable=jax.process_index() != 0,
-    )
-    epoch_acc = _Epoch()
-    t_epoch = time.perf_counter()
-    if stop is not None:
-        stop.armed = True  # a signal now ends the run after its step, with a checkpoint
-    while step < total_steps:
-        batch = next(train_iter)
-        batch = parallel.shard_batch({"image": batch["image"], "target": batch["target"]}, mesh)
-        t0 = time.perf_counter()
-        state, out = train_step(state, batch)
-        loss = float(out["loss"])
-        finite = bool(out["finite"])
-        raise_save_errors(latest, best)  # a save that failed meanwhile stops the run now
-        step += 1
-        dt = time.perf_counter() - t0
-        if finite:
-            consecutive_bad = 0
-            epoch_acc.loss_sum += loss
-            for k, v in out.items():
-                if k not in ("loss", "finite"):
-                    epoch_acc.terms[k] = epoch_acc.terms.get(k, 0.0) + float(v)
-        else:
-            consecutive_bad += 1
-            epoch_acc.skipped += 1
-            if consecutive_bad >= config.max_consecutive_nonfinite:
-                bar.close()
-                raise NonFiniteLossError(
-                    f"{consecutive_bad} consecutive non-finite losses (step {step}); "
-                    f"lower --lr (now {config.lr}) or check the data"
-                )
-        epoch_acc.steps += 1
-        epoch_acc.images += config.batch_size
-        bar.set_postfix(
-            loss=f"{loss:.4f}",
-            img_s=f"{config.batch_size / max(dt, 1e-9):.1f}",
-            epoch=f"{math.ceil(step / steps_per_epoch)}/{config.epochs}",
-        )
-        bar.update(1)
-
-        end_of_epoch = step % steps_per_epoch == 0
-        if (
-            config.checkpoint_every_steps
-            and step % config.checkpoint_every_steps == 0
-            and not end_of_epoch
-        ):
-            save_model_checkpoint(latest, step, state, metadata, data_state=train_iter.get_state())
-        if end_of_epoch:
-            epoch = step // steps_per_epoch
-            epoch_acc.seconds = time.perf_counter() - t_epoch
-            result = _evaluate(predict, state, mesh, data, config)
-            good = max(epoch_acc.steps - epoch_acc.skipped, 1)
-            record = {
-                "epoch": epoch,
-                "step": step,
-                "train_loss": epoch_acc.loss_sum / good,
-                **{f"train_{k}": v / good for k, v in epoch_acc.terms.items()},
-                "skipped_nonfinite": epoch_acc.skipped,
-                "images_per_s": epoch_acc.images / max(epoch_acc.seconds, 1e-9),
-                "val_accuracy": result.accuracy,
-                "val_correct": int(result.success.sum()),
-                "val_count": result.count,
-            }
-            bar.write(
-                f"epoch {epoch}/{config.epochs}: loss {record['train_loss']:.4f}  "
-                f"val grasp accuracy {100 * result.accuracy:.2f}% "
-                f"({record['val_correct']}/{result.count})"
-                + (f"  skipped {epoch_acc.skipped} non-finite steps" if epoch_acc.skipped else "")
-            )
-            _log_epoch(workdir, writer, record)
-            save_model_checkpoint(latest, step, state, metadata, data_state=train_iter.get_state())
-            if epoch_acc.skipped < epoch_acc.steps:  # not the unchanged model of a skipped epoch
-                save_model_checkpoint(
-                    best, step, state, metadata, metrics={"val_accuracy": result.accuracy}
-                )
-            report = {**result.summary(), "epoch": epoch, "step": step}
-            epoch_acc = _Epoch()
-            t_epoch = time.perf_counter()
-        if on_step is not None:
-            on_step(step, latest)
-        if stop:
-            bar.close()
-            now = (latest, step, state, metadata)
-            save = functools.partial(save_model_checkpoint, *now, data_state=train_iter.get_state())
-            stop_training(stop, step, latest, [best], save)
-    bar.close()
-    finish_saves(latest, best)
-    if stop is not None:
-        stop.armed = False
-    if writer is not None:
-        writer.close()
-    if best.latest_step() is None:
+    fold, state = _setup(config, workdir, data)
+    state, step, train_iter = _restore_or_init(fold, state)
+    state, step, report = _train_loop(fold, state, step, train_iter, on_step=on_step, stop=stop)
+    finish_saves(fold.latest, fold.best)
+    if fold.writer is not None:
+        fold.writer.close()
+    if fold.best.latest_step() is None:
         raise NonFiniteLossError(
             f"every training step was non-finite ({step} steps): nothing was learned and no "
             f"best checkpoint saved; lower --lr (now {config.lr}) or check the data"
         )
-    if report is None:  # Resumed a finished run: evaluate the final state once more.
-        result = _evaluate(predict, state, mesh, data, config)
-        report = {**result.summary(), "epoch": config.epochs, "step": step}
+    if report is None:  # resumed a finished run: evaluate the final state once more
+        report = {**_evaluate(fold, state).summary(), "epoch": config.epochs, "step": step}
     report["best_val_accuracy"] = _best_accuracy(workdir)
     report["split"] = data.split_report
-    atomic_write_text(workdir / "report.json", json.dumps(report, indent=2))
+    if fold.primary:
+        atomic_write_text(workdir / "report.json", json.dumps(report, indent=2))
     return report
 
 
@@ -496,7 +514,6 @@ __all__ = [
     "build_optimizer",
     "make_predict_fn",
     "make_train_step",
-    "restore_checkpoint",
     "train_and_evaluate",
     "train_fold",
 ]

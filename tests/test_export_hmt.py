@@ -11,16 +11,16 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from conftest import (
+
+from hmt_jax import export
+from hmt_jax.ops import scan_native
+from hmt_jax.testing import (
     assert_matches_live,
     needs_cxx,
     peak_images,
     tiny_export_model,
     two_cpu_devices_env,
 )
-
-from hmt_jax import export
-from hmt_jax.ops import scan_native
 
 K = 3
 # The live model and the exports run the same network on the same CPU; the fused export
@@ -32,7 +32,7 @@ REL = 1e-5
 def _export_cli(tmp_path, model, config, *extra):
     out = tmp_path / "model.hmt"
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr("hmt_jax.evaluate_lib.load_model", lambda path: (model, config))
+        mp.setattr("hmt_jax.checkpoints.load_model", lambda path: (model, config))
         rc = export.main(["--checkpoint", "x", "--out", str(out), "--num-grasps", str(K), *extra])
     assert rc == 0
     return out
@@ -138,7 +138,7 @@ def test_native_export_made_on_two_devices_holds_the_plain_kernel(tmp_path):
 import sys
 sys.path.insert(0, {str(Path(__file__).parent)!r})
 import jax
-from conftest import tiny_export_model
+from hmt_jax.testing import tiny_export_model
 from hmt_jax import export
 assert jax.device_count() == 2
 export.export_model(*tiny_export_model(), {str(tmp_path / "two.hmt")!r}, 3, ("cpu",), "native")

@@ -8,7 +8,8 @@ import sys
 import jax
 import numpy as np
 import pytest
-from conftest import assert_matches_live, peak_images, tiny_export_model
+
+from hmt_jax.testing import assert_matches_live, peak_images, tiny_export_model
 
 pytest.importorskip("jax2onnx", reason="ONNX export needs jax2onnx (the test extra)")
 pytest.importorskip("onnxruntime", reason="ONNX export needs onnxruntime (the test extra)")
@@ -29,7 +30,7 @@ def exported(tmp_path_factory):
     model, config = tiny_export_model()
     out = tmp_path_factory.mktemp("onnx") / "model.onnx"
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr("hmt_jax.evaluate_lib.load_model", lambda path: (model, config))
+        mp.setattr("hmt_jax.checkpoints.load_model", lambda path: (model, config))
         rc = export.main(["--checkpoint", "unused", "--out", str(out), "--num-grasps", str(K)])
     assert rc == 0
     return model, config, out

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import FIXTURES
 from scipy import ndimage
 
 from hmt_jax import grasp_jax
 from hmt_jax.grasp import fast
 from hmt_jax.grasp import postprocess as pp
+from hmt_jax.testing import FIXTURES
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-from conftest import FIXTURES
 
 from hmt_jax.grasp.geometry import grasp_to_points, points_to_grasp
 from hmt_jax.grasp.io import (
@@ -17,6 +16,7 @@ from hmt_jax.grasp.io import (
     read_jacquard_grasps,
     read_ocid_grasps,
 )
+from hmt_jax.testing import FIXTURES
 
 
 def _load(name):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import FIXTURES
 
 from hmt_jax.grasp.geometry import grasp_to_points
 from hmt_jax.grasp.iou import polygon_iou_exact, rect_iou, rect_iou_reference
@@ -15,6 +14,7 @@ from hmt_jax.grasp.raster import (
     polygon_intersections_reference,
     polygon_pixels_reference,
 )
+from hmt_jax.testing import FIXTURES
 
 
 def _pairs():

@@ -6,12 +6,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import FIXTURES
 from scipy import ndimage
 
 from hmt_jax import grasp_jax as gj
 from hmt_jax.grasp import postprocess as pp
 from hmt_jax.grasp.geometry import grasp_to_points
+from hmt_jax.testing import FIXTURES
 
 # Tolerance of the float32 maps against scipy's (float64 sums rounded to float32 per pass), as
 # a fraction of each image's input scale: the a-priori bound is 24 float32 ulps of the scale

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import FIXTURES
 
 from hmt_jax.grasp.geometry import grasp_to_points
 from hmt_jax.grasp.match import count_from_padding, match_grasps, match_grasps_reference
+from hmt_jax.testing import FIXTURES
 
 
 def _fixture():

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import FIXTURES
 
 from hmt_jax.grasp.postprocess import (
     detect_grasps,
@@ -13,6 +12,7 @@ from hmt_jax.grasp.postprocess import (
     post_process,
     post_process_reference,
 )
+from hmt_jax.testing import FIXTURES
 
 
 def _fixture():

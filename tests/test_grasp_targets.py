@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import FIXTURES
 
 from hmt_jax.grasp.geometry import grasp_to_points
 from hmt_jax.grasp.targets import (
@@ -13,6 +12,7 @@ from hmt_jax.grasp.targets import (
     training_targets,
     training_targets_reference,
 )
+from hmt_jax.testing import FIXTURES
 
 
 def _fixture():

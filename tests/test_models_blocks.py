@@ -8,7 +8,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import fixture_paths
 from flax import nnx
 
 from hmt_jax.models.conv import BatchNorm, ConvBNAct, DoubleConv, load_torch_double_conv
@@ -29,6 +28,7 @@ from hmt_jax.models.vmamba import (
     depthwise_conv_reference,
     load_torch_ss2d,
 )
+from hmt_jax.testing import fixture_paths
 from hmt_jax.tools.parity import check_file, load_fixture
 
 BLOCK_FIXTURES = [

@@ -7,8 +7,8 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import FIXTURES, JACQUARD_SAMPLES
 
+from hmt_jax.testing import FIXTURES, JACQUARD_SAMPLES
 from hmt_jax.tools import parity
 
 GRASP = [

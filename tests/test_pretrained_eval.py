@@ -8,13 +8,13 @@ import json
 
 import numpy as np
 import pytest
-from conftest import FIXTURES
 from flax import nnx
 
 import evaluate
 from hmt_jax.config import Config
 from hmt_jax.data.jacquard_reference import list_views, load_view, reference_resize
 from hmt_jax.models.grconvnet import GRConvNet, grconvnet_torch_state_dict
+from hmt_jax.testing import FIXTURES
 from hmt_jax.tools import parity
 from hmt_jax.weights import WeightsFileError, read_weights, write_weights
 
@@ -181,11 +181,11 @@ def test_init_weights_fine_tunes_from_the_file(small_weights, smoke_dir, tmp_pat
     import jax.numpy as jnp
 
     from hmt_jax import train_lib
-    from hmt_jax.evaluate_lib import load_model
+    from hmt_jax.checkpoints import load_model
 
     # The train step replaced by one that changes nothing (its compilation costs ~30 s on
     # two cores), so the run's checkpoint holds exactly the weights it started from.
-    def still(graphdef):
+    def still(graphdef, loss="mean"):
         return lambda state, batch: (state, {"loss": jnp.float32(0.5), "finite": jnp.bool_(True)})
 
     monkeypatch.setattr(train_lib, "make_train_step", still)

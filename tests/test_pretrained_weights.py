@@ -10,7 +10,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import FIXTURES, SHARED
 from flax import nnx
 
 from hmt_jax.models.grconvnet import (
@@ -19,6 +18,7 @@ from hmt_jax.models.grconvnet import (
     load_torch_grconvnet,
     xavier,
 )
+from hmt_jax.testing import FIXTURES, SHARED
 from hmt_jax.tools import parity
 from hmt_jax.weights import (
     WeightsFileError,

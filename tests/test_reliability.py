@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import orbax.checkpoint as ocp
 import pytest
-from conftest import REPO, train_with_signal
 
 from hmt_jax import cli
 from hmt_jax.checkpoints import CheckpointSaveError, DamagedCheckpointError
 from hmt_jax.config import Config
+from hmt_jax.testing import REPO, train_with_signal
 from hmt_jax.workdir import (
     ConfigChangedError,
     WorkdirBusyError,
@@ -197,19 +197,12 @@ class _NaNImages:
         self.split_report = task.split_report
 
     def train_iterator(self, num_epochs=None, seed=0):
-        inner = self.task.train_iterator(num_epochs=num_epochs, seed=seed)
+        # A grain map keeps it a checkpointable grain iterator, as the loop saves it.
+        ds = self.task.train_dataset(num_epochs, seed)
+        return iter(ds.map(lambda b: {**b, "image": np.full_like(b["image"], np.nan)}))
 
-        class It:
-            def __next__(self):
-                b = next(inner)
-                return {**b, "image": np.full_like(b["image"], np.nan)}
-
-            get_state, set_state = inner.get_state, inner.set_state
-
-        return It()
-
-    def eval_batches(self, pad_to_multiple=1):
-        return self.task.eval_batches(pad_to_multiple=pad_to_multiple)
+    def eval_batches(self, **kw):
+        return self.task.eval_batches(**kw)
 
 
 def test_non_finite_hyper_parameters_are_argument_errors(capsys):
@@ -329,8 +322,8 @@ def test_bad_flags_fail_before_the_dataset_is_built(capsys):
 
 
 def test_evaluate_a_missing_folder_creates_nothing(tmp_path, capsys):
+    from hmt_jax.checkpoints import load_model
     from hmt_jax.evaluate_lib import evaluate as evaluate_run
-    from hmt_jax.evaluate_lib import load_model
 
     missing = tmp_path / "nowhere"
     with pytest.raises(FileNotFoundError, match="no such run folder or checkpoint"):

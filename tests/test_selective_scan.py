@@ -19,7 +19,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import HAVE_CXX, fixture_paths, needs_cxx, two_cpu_devices_env
 
 from hmt_jax.ops import IMPLS, auto_impl, runnable_impls, selective_scan
 from hmt_jax.ops.scan_associative import make_chunked
@@ -30,6 +29,7 @@ from hmt_jax.ops.scan_native import (
     native_available,
     selective_scan_native,
 )
+from hmt_jax.testing import HAVE_CXX, fixture_paths, needs_cxx, two_cpu_devices_env
 from hmt_jax.tools.checks_ops import run_impl
 from hmt_jax.tools.parity import load_fixture, scale_error
 

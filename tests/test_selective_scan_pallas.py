@@ -18,11 +18,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import fixture_paths
 from test_selective_scan import NAMES, TOL_BF16, TOL_F32, make_inputs, value_and_grads
 
 from hmt_jax.ops import IMPLS
 from hmt_jax.ops.scan_pallas import PallasConfig, _segments, make_pallas
+from hmt_jax.testing import fixture_paths
 from hmt_jax.tools.parity import load_fixture, scale_error
 
 INTERPRET = os.environ.get("HMT_PALLAS_INTERPRET", "1") != "0"

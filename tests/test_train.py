@@ -14,9 +14,9 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 import pytest
-from conftest import needs_cxx, train_with_signal, two_cpu_devices_env
 
 from hmt_jax.config import Config
+from hmt_jax.testing import needs_cxx, train_with_signal, two_cpu_devices_env
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -73,7 +73,8 @@ def _run_cli(args, check=True):
 
 
 def test_train_resume_evaluate_export_predict(data_dir, tmp_path):
-    from hmt_jax.evaluate_lib import evaluate, load_model
+    from hmt_jax.checkpoints import load_model
+    from hmt_jax.evaluate_lib import evaluate
     from hmt_jax.export import export_model, inference_fn, load_exported
     from hmt_jax.predict import GraspPredictor
     from hmt_jax.train_lib import train_and_evaluate
@@ -255,7 +256,7 @@ class _NaNTask:
 
         return It()
 
-    def eval_batches(self, pad_to_multiple=1):
+    def eval_batches(self, **kw):
         raise AssertionError("never reached")
 
 
@@ -273,7 +274,8 @@ def test_real_jacquard_samples_train_evaluate_export_predict(jacquard_samples, t
     """The same path on the real Jacquard sample pack (48 views), in place in ../shared."""
     import cv2
 
-    from hmt_jax.evaluate_lib import evaluate, load_model
+    from hmt_jax.checkpoints import load_model
+    from hmt_jax.evaluate_lib import evaluate
     from hmt_jax.export import export_model
     from hmt_jax.predict import GraspPredictor
     from hmt_jax.train_lib import train_and_evaluate

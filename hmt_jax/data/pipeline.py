@@ -35,6 +35,7 @@ import tensorflow_datasets as tfds
 
 from hmt_jax.data import builders, splits, transforms
 from hmt_jax.grasp.targets import training_targets
+from hmt_jax.parallel import primary_first, process_shard
 
 EVAL_POINTS_MULTIPLE = 8
 
@@ -337,7 +338,8 @@ def make_task(config=None, *, workdir: str | Path | None = None, **overrides) ->
     cfg.update(overrides)
     name = cfg["dataset"]
     data_dir = Path(cfg["data_dir"]).expanduser() if cfg["data_dir"] else default_data_dir(workdir)
-    builder = builders.prepare(name, data_dir, cfg["manual_dir"], cfg["dataset_config"])
+    with primary_first("data.prepare"):  # multi-host: built once, by process 0
+        builder = builders.prepare(name, data_dir, cfg["manual_dir"], cfg["dataset_config"])
     meta = builder.info.metadata
     n = builder.info.splits[builders.DEFAULT_SPLIT].num_examples
     missing = [k for k in ("image_id", "object_id", "groups") if k not in meta]
@@ -381,13 +383,6 @@ def make_task(config=None, *, workdir: str | Path | None = None, **overrides) ->
         records={k: list(meta[k]) for k in ("image_id", "object_id", "groups")},
         train_source=train_source,
     )
-
-
-def process_shard() -> tuple[int, int]:
-    """(this JAX process's index, the process count): the shard a process reads."""
-    import jax
-
-    return jax.process_index(), jax.process_count()
 
 
 def _fresh_scenes(builder, built: int, count: int):

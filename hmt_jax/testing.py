@@ -1,27 +1,23 @@
-"""Shared test helpers: fixture paths and the ../shared data the brief puts beside the repo."""
+"""Helpers shared by the test suites (tests/, data/*/): paths of the reference fixtures and of
+the ../shared data beside the repository, the C++-compiler marker, child-process launchers
+for multi-device and signal tests, and the tiny export model. Pytest fixtures are in the
+repository's root conftest.py; test modules import these names from here.
+"""
 
 from __future__ import annotations
 
 import os
 import shutil
-import tempfile
+import subprocess
+import sys
 from pathlib import Path
 
-# One persistent XLA compilation cache for the whole run, shared with the subprocesses the
-# end-to-end tests start and with pytest-xdist workers: the tiny HMT train step takes tens of
-# seconds to compile on 2 cores and seconds to load. Set before JAX reads its configuration.
-os.environ.setdefault(
-    "JAX_COMPILATION_CACHE_DIR", str(Path(tempfile.gettempdir()) / "hmt_jax_test_jit_cache")
-)
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
-
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-
-jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+import jax
+import numpy as np
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+
 # Where the native C++ scan kernel can be built: a CPU backend and the compiler it uses.
 HAVE_CXX = jax.default_backend() == "cpu" and shutil.which(os.environ.get("CXX", "c++")) is not None
 needs_cxx = pytest.mark.skipif(
@@ -64,9 +60,6 @@ sys.exit(cli.run(lambda argv: train.main(argv, on_step=hook), sys.argv[4:], prog
 
 def train_with_signal(args, at: int, how: str, timeout: int = 900):
     """Runs train.py ``args`` in a child process that gets signal ``how`` after step ``at``."""
-    import subprocess
-    import sys
-
     return subprocess.run(
         [sys.executable, "-c", TRAIN_WITH_SIGNAL, str(REPO), str(at), how, *map(str, args)],
         cwd=REPO,
@@ -84,13 +77,6 @@ JACQUARD_SAMPLES = SHARED / "data" / "jacquard_samples"
 
 def fixture_paths(kind_prefix: str = "") -> list[Path]:
     return sorted(p for p in FIXTURES.glob("*.npz") if p.name.startswith(kind_prefix))
-
-
-@pytest.fixture(scope="session")
-def jacquard_samples() -> Path:
-    if not JACQUARD_SAMPLES.is_dir():
-        pytest.skip(f"real Jacquard samples not found at {JACQUARD_SAMPLES} (../shared absent)")
-    return JACQUARD_SAMPLES
 
 
 def tiny_export_model():
