@@ -19,8 +19,8 @@ stderr (``train.py: error: ...``, the form argparse uses) and an exit status:
 * 130 / 143: stopped by SIGINT / SIGTERM (128 + the signal number, the shell's convention).
 
 Anything else is a bug and keeps Python's traceback. ``--debug`` anywhere on the command line
-shows the traceback of every error, and orbax's log lines about a failed background save,
-which are otherwise hidden because the failure is reported once, by the error itself.
+shows the traceback of every error, and what a failed orbax save or restore logs from its
+background threads, which is otherwise hidden because the error itself reports it once.
 """
 
 from __future__ import annotations
@@ -74,11 +74,43 @@ def exit_status(exc: BaseException) -> int | None:
 
 
 class _HideOrbaxErrors(logging.Filter):
-    """Drops orbax's ERROR records: each is a background save failure that the training loop
-    raises again as one ``RunError`` naming the path and the cause."""
+    """Drops the log records a failed orbax save or restore leaves behind: orbax's own ERROR
+    records and asyncio's "exception was never retrieved" for its abandoned tasks. Each such
+    failure reaches the caller as one exception, which ``run`` reports."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        return not (record.levelno >= logging.ERROR and f"{os.sep}orbax{os.sep}" in record.pathname)
+        if record.levelno < logging.ERROR:
+            return True
+        if f"{os.sep}orbax{os.sep}" in record.pathname:
+            return False
+        return not (record.name == "asyncio" and "exception was never retrieved" in str(record.msg))
+
+
+_HIDE = _HideOrbaxErrors()
+_LOGGERS = ("absl", "asyncio")
+
+
+def _quiet_unraisable(unraisable) -> None:
+    # orbax's tensorstore callbacks of a failed restore land on its closed event loop when
+    # collected, often at exit: "Event loop is closed", nothing a user can act on.
+    exc = unraisable.exc_value
+    if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
+        return
+    _previous_unraisablehook(unraisable)
+
+
+_previous_unraisablehook = sys.unraisablehook
+
+
+def _hide_background_noise(hide: bool) -> None:
+    # Left in place after run returns: the noise comes when the objects are collected,
+    # usually as the process exits.
+    global _previous_unraisablehook
+    for name in _LOGGERS:
+        (logging.getLogger(name).addFilter if hide else logging.getLogger(name).removeFilter)(_HIDE)
+    if hide and sys.unraisablehook is not _quiet_unraisable:
+        _previous_unraisablehook = sys.unraisablehook
+        sys.unraisablehook = _quiet_unraisable
 
 
 def _close_progress_bars() -> None:
@@ -100,9 +132,7 @@ def run(
     args = list(sys.argv[1:] if argv is None else argv)
     prog = prog or os.path.basename(sys.argv[0]) or "hmt_jax"
     debug = "--debug" in args
-    hide = _HideOrbaxErrors()
-    if not debug:
-        logging.getLogger("absl").addFilter(hide)
+    _hide_background_noise(not debug)
     try:
         return int(main(args) or 0)
     except (Exception, KeyboardInterrupt) as e:  # noqa: BLE001 - sorted by exit_status
@@ -117,8 +147,6 @@ def run(
             message = "interrupted"
         print(f"{prog}: error: {message}", file=sys.stderr)
         return status
-    finally:
-        logging.getLogger("absl").removeFilter(hide)
 
 
 __all__ = [

@@ -37,9 +37,7 @@ def load_model(checkpoint: str | Path, config: Config | None = None):
         manager_dir, step = checkpoint.parent, int(checkpoint.name)
     else:
         manager_dir, step = checkpoint, None
-    manager = ocp.CheckpointManager(
-        manager_dir, options=ocp.CheckpointManagerOptions(read_only=True, create=False)
-    )
+    manager = ocp.CheckpointManager(manager_dir, options=ocp.CheckpointManagerOptions(create=False))
     step = manager.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"{checkpoint}: no checkpoint found (expected a step folder)")

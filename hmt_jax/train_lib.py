@@ -186,7 +186,7 @@ def restore_checkpoint(path_or_manager, abstract_state, step=None, with_data=Tru
     else:
         manager = ocp.CheckpointManager(
             Path(path_or_manager).absolute(),
-            options=ocp.CheckpointManagerOptions(read_only=True, create=False),
+            options=ocp.CheckpointManagerOptions(create=False),
         )
     step = manager.latest_step() if step is None else step
     if step is None:

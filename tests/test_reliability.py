@@ -14,6 +14,7 @@ import logging
 import shutil
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import numpy as np
@@ -120,6 +121,9 @@ def test_unfinished_and_damaged_checkpoints_are_named_and_resume_truncates_the_m
     assert report["step"] == 6 and _steps(workdir / "checkpoints")[-1] == "6"
 
 
+# orbax's abandoned restore tasks end on its closed event loop when collected (an
+# "Event loop is closed" that cli.run hides from a command line's stderr).
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_evaluate_names_a_damaged_checkpoint(interrupted, tmp_path, capsys):
     from hmt_jax.evaluate_lib import evaluate as evaluate_run
 
@@ -384,7 +388,7 @@ def test_cli_user_errors_are_one_line(exc, status, capsys):
     assert (str(exc) or "interrupted") in err
 
 
-def test_cli_debug_shows_the_traceback_and_bugs_keep_it(capsys):
+def test_cli_debug_shows_the_traceback_and_bugs_keep_it(capsys, monkeypatch):
     assert cli.run(_raises(ValueError("bad")), ["--debug"], prog="prog") == 2
     err = capsys.readouterr().err
     assert "Traceback" in err and err.endswith("prog: error: bad\n")
@@ -399,6 +403,17 @@ def test_cli_debug_shows_the_traceback_and_bugs_keep_it(capsys):
     assert hide.filter(record)
     record.levelno, record.pathname = logging.ERROR, __file__
     assert hide.filter(record)
+    lost = logging.LogRecord(
+        "asyncio", logging.ERROR, "x", 1, "Task exception was never retrieved", (), None
+    )
+    assert not hide.filter(lost)
+    passed = []
+    monkeypatch.setattr(cli, "_previous_unraisablehook", passed.append)
+    closed = types.SimpleNamespace(exc_value=RuntimeError("Event loop is closed"))
+    other = types.SimpleNamespace(exc_value=RuntimeError("something else"))
+    cli._quiet_unraisable(closed)
+    cli._quiet_unraisable(other)
+    assert passed == [other]
 
 
 def test_train_cli_missing_manual_dir_is_one_message(tmp_path):
