@@ -85,6 +85,38 @@ def _smooth_noise(rng, shape, cells, sigma=1.0) -> np.ndarray:
     return cv2.resize(small, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
 
 
+def sensor_noise(
+    rng, z: np.ndarray, occupied: np.ndarray, light_angle: float, px_scale: float = 1.0
+) -> np.ndarray:
+    """The synthetic set's depth sensor model, applied to a clean depth (H, W) metres.
+
+    Depth-dependent Gaussian noise, a smooth bias, 1 mm quantisation and holes (0): speckle,
+    the projector's shadow beside ``occupied`` (H, W) bool pixels on the side away from
+    ``light_angle`` (rad, image frame), and a few blobs. ``px_scale`` is the number of pixels
+    that span what one pixel of the synthetic scenes (``PX_METRES``) spans, so that shadows
+    and blobs keep their size in metres at another resolution.
+    """
+    h, w = z.shape
+    # Structured-light noise grows with the square of the distance; plus a smooth bias.
+    z = z + rng.standard_normal(z.shape, dtype=np.float32) * (0.0012 * (z / 0.75) ** 2)
+    z = z + _smooth_noise(rng, (h, w), 8, 0.0008)
+    z = np.round(z * 1000.0) / 1000.0  # 1 mm steps like a 16-bit mm sensor
+    holes = rng.random((h, w), dtype=np.float32) < 0.003
+    occ = occupied.astype(np.uint8)
+    dx = 4 * px_scale * np.cos(light_angle + np.pi)
+    dy = 4 * px_scale * np.sin(light_angle + np.pi)
+    moved = cv2.warpAffine(occ, np.float32([[1, 0, dx], [0, 1, dy]]), (w, h)) > 0
+    holes |= moved & (occ == 0) & (rng.random((h, w), dtype=np.float32) < 0.7)
+    for _ in range(rng.poisson(1.5)):
+        cy, cx = rng.uniform(0, (h, w))
+        ax = rng.uniform(2, 8, size=2) * px_scale
+        blob = np.zeros((h, w), np.uint8)
+        axes = (int(ax[0]), int(ax[1]))
+        cv2.ellipse(blob, (int(cx), int(cy)), axes, rng.uniform(0, 180), 0, 360, 1, -1)
+        holes |= blob > 0
+    return np.where(holes, 0.0, z).astype(np.float32)
+
+
 def make_textures(seed: int, size: int = 448) -> list[np.ndarray]:
     """Four table textures (size, size) float32 in [0, 1]: wood, granite, cloth, mottled."""
     rng = np.random.default_rng((seed, 10**9))
@@ -324,21 +356,4 @@ class SceneGenerator:
         cam = rng.uniform(0.68, 0.82)
         gx, gy = rng.uniform(-4e-5, 4e-5, size=2)  # table tilt, ~1 cm across the image
         z = cam + gx * (xx - n / 2) + gy * (yy - n / 2) - height
-        # Structured-light noise grows with the square of the distance; plus a smooth bias.
-        z = z + rng.standard_normal(z.shape, dtype=np.float32) * (0.0012 * (z / 0.75) ** 2)
-        z = z + _smooth_noise(rng, (n, n), 8, 0.0008)
-        z = np.round(z * 1000.0) / 1000.0  # 1 mm steps like a 16-bit mm sensor
-        holes = rng.random((n, n), dtype=np.float32) < 0.003
-        # The projector's shadow: table pixels just beside objects, on the side away from it.
-        occ = (labels > 0).astype(np.uint8)
-        dx, dy = 4 * np.cos(light_angle + np.pi), 4 * np.sin(light_angle + np.pi)
-        moved = cv2.warpAffine(occ, np.float32([[1, 0, dx], [0, 1, dy]]), (n, n)) > 0
-        holes |= moved & (occ == 0) & (rng.random((n, n), dtype=np.float32) < 0.7)
-        for _ in range(rng.poisson(1.5)):
-            cy, cx = rng.uniform(0, n, size=2)
-            ax = rng.uniform(2, 8, size=2)
-            blob = np.zeros((n, n), np.uint8)
-            axes = (int(ax[0]), int(ax[1]))
-            cv2.ellipse(blob, (int(cx), int(cy)), axes, rng.uniform(0, 180), 0, 360, 1, -1)
-            holes |= blob > 0
-        return np.where(holes, 0.0, z).astype(np.float32)
+        return sensor_noise(rng, z, labels > 0, light_angle)

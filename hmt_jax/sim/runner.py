@@ -1,0 +1,537 @@
+"""The benchmark loop: scenes cleared grasp by grasp, in one or several processes.
+
+A scene is built (``scenes.build_scene``), then until the table is clear or
+``max_failures`` attempts in a row have failed: the camera renders a frame, the policy
+proposes a grasp, the gripper executes it, a lifted object leaves the scene, objects pushed
+out of the workspace are removed (lost). ``isolated`` scenes get one attempt each (the
+paper's protocol: N trials per object, success rate = successes / trials).
+
+Every scene depends on ``(scenario, seed, index)`` only: it is built in a reset world, and
+the camera noise and the random policy draw from the scene's own streams, so a worker
+process computes exactly what the main process would; results are gathered in scene order.
+Only the wall-clock timings differ between runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import multiprocessing
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from hmt_jax.sim.camera import CameraConfig, render, side_view
+from hmt_jax.sim.gripper import CAUSES, STROKE_M, Gripper, GripperConfig
+from hmt_jax.sim.policies import Observation, Policy, make_policy, policy_name
+from hmt_jax.sim.scenes import (
+    SCENARIOS,
+    TIME_STEP,
+    build_scene,
+    object_set,
+    remove_lost,
+    scene_rng,
+    settle,
+)
+
+# Stream numbers of a scene's random generators (scene layout is stream 0).
+NOISE_STREAM, POLICY_STREAM = 1, 2
+GIF_SIZE = (240, 180)
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    scenario: str = "isolated"
+    objects: str = "pybullet"  # an object set name (scenes.OBJECT_SETS) ...
+    objects_dir: str | None = None  # ... or a folder of <name>/model.urdf (wins)
+    policy: str = "analytic"
+    trials: int = 20  # isolated: scenes (one attempt each) per object
+    scenes: int = 10  # the other scenarios: scenes to clear
+    num_objects: int | None = None  # objects per scene (default: the scenario's)
+    seed: int = 0
+    max_failures: int = 4  # a scene ends after this many failed attempts in a row
+    depth_noise: bool = False
+    camera: CameraConfig = CameraConfig()
+    gripper: GripperConfig = GripperConfig()
+
+    def __post_init__(self):
+        if self.scenario not in SCENARIOS:
+            raise ValueError(f"--scenario {self.scenario!r}: choose from {tuple(SCENARIOS)}")
+        for name in ("trials", "scenes", "max_failures"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be >= 1")
+        if self.num_objects is not None and self.num_objects < 1:
+            raise ValueError(f"--num-objects {self.num_objects}: must be >= 1")
+        if self.camera.noise != self.depth_noise:
+            object.__setattr__(
+                self, "camera", dataclasses.replace(self.camera, noise=self.depth_noise)
+            )
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+
+# --------------------------------------------------------------------------- one process
+
+
+class Worker:
+    """One physics client, the gripper, the policy and the objects: runs whole scenes."""
+
+    def __init__(self, config: SimConfig, policy: Policy | None = None):
+        import pybullet as p
+
+        self.config = config
+        self.objects = object_set(config.objects, config.objects_dir)
+        self.policy = policy if policy is not None else make_policy(config.policy, gripper=config.gripper)
+        self.client = p.connect(p.DIRECT)
+        self.gripper = Gripper(self.client, config.gripper)
+        self.camera = config.camera.camera_model()
+
+    def close(self) -> None:
+        import pybullet as p
+
+        p.disconnect(physicsClientId=self.client)
+
+    def run_scene(self, index: int, figures: int = 0, gif: int = 0) -> dict:
+        """Builds and clears scene ``index``; -> its record (attempts, counts, timings) and,
+        for the first ``figures`` / ``gif`` attempts, images (popped by the caller)."""
+        cfg, c = self.config, self.client
+        t0 = time.perf_counter()
+        state = build_scene(c, cfg.scenario, self.objects, cfg.seed, index, cfg.num_objects)
+        build_s = time.perf_counter() - t0
+        self.gripper.load()
+        self.gripper.park()
+        noise_rng = scene_rng(cfg.scenario, cfg.seed, index, NOISE_STREAM)
+        policy_rng = scene_rng(cfg.scenario, cfg.seed, index, POLICY_STREAM)
+        attempts, images, frames = [], [], []
+        failures, removed = 0, 0
+        max_attempts = 1 if cfg.scenario == "isolated" else None
+        while state.bodies and failures < cfg.max_failures:
+            if max_attempts is not None and len(attempts) >= max_attempts:
+                break
+            k = len(attempts)
+            t = time.perf_counter()
+            frame = render(c, cfg.camera, noise_rng)
+            render_s = time.perf_counter() - t
+            obs = Observation(frame.rgb, frame.depth, frame.seg, self.camera, list(state.bodies))
+            t = time.perf_counter()
+            prop = self.policy.propose(obs, policy_rng)
+            policy_s = time.perf_counter() - t
+            isolated_name = state.placed[0] if cfg.scenario == "isolated" else None
+            record = {"scene": index, "attempt": k, "object": isolated_name, "success": False}
+            if prop is None:
+                record.update(cause="no grasp", grasp_px=None, grasp_world=None)
+                record.update(sim_s=0.0, timing=dict(render_s=render_s, policy_s=policy_s))
+                record["timing"]["physics_s"] = 0.0
+                attempts.append(record)
+                failures += 1
+                continue
+            r, col = (int(round(v)) for v in prop.center)
+            h, w = frame.seg.shape
+            target = int(frame.seg[min(max(r, 0), h - 1), min(max(col, 0), w - 1)])
+            gif_this = gif and index < gif and k < gif
+            if gif_this:
+                self.gripper.on_frame = lambda: frames[-1].append(
+                    side_view(c, size=GIF_SIZE)
+                )
+                frames.append([])
+            want_image = figures and index < figures and k < figures
+            g = prop.grasp
+            out = self.gripper.execute(
+                g.position,
+                g.yaw,
+                g.opening_m,
+                list(state.bodies),
+                side_view=(lambda: side_view(c)) if want_image else None,
+            )
+            self.gripper.on_frame = None
+            lifted = [state.bodies[b] for b in out.lifted]
+            # The object an attempt counts for: what it lifted, else what lay under its centre.
+            name = isolated_name or (lifted[0] if lifted else state.bodies.get(target))
+            for b in out.lifted:
+                self._remove(state, b)
+            removed += len(out.lifted)
+            t = time.perf_counter()
+            settle_s = settle(c, state.bodies, max_s=1.0, min_s=0.1) if state.bodies else 0.0
+            physics_s = out.physics_s + time.perf_counter() - t
+            lost = remove_lost(c, state)
+            failures = 0 if out.success else failures + 1
+            record.update(
+                object=name,
+                success=out.success,
+                cause=out.cause,
+                grasp_px=[*prop.center, prop.angle, prop.length_px],
+                grasp_world=[*(float(v) for v in g.position), g.yaw, g.opening_m],
+                quality=g.quality,
+                policy_info=prop.info,
+                contact=self._contact(out.contact, state),
+                opening_m=out.opening_m,
+                pad_z_m=out.pad_z_m,
+                lifted=lifted,
+                lost=lost,
+                sim_s=out.sim_s + settle_s,
+                timing=dict(render_s=render_s, policy_s=policy_s, physics_s=physics_s),
+            )
+            attempts.append(record)
+            if want_image:
+                images.append(
+                    dict(
+                        rgb=frame.rgb,
+                        depth=frame.depth,
+                        corners=prop.corners,
+                        side=out.side_view,
+                        record=record,
+                    )
+                )
+        if not state.bodies:
+            ended = "clear"
+        elif failures >= cfg.max_failures:
+            ended = "failures"
+        else:
+            ended = "single attempt"
+        return {
+            "scene": index,
+            "placed": state.placed,
+            "removed": removed,
+            "lost": state.lost,
+            "skipped": state.skipped,
+            "remaining": list(state.bodies.values()),
+            "attempts": attempts,
+            "ended": ended,
+            "build_s": build_s,
+            "settle_sim_s": state.settle_s,
+            "_images": images,
+            "_frames": [f for f in frames if f],
+        }
+
+    @staticmethod
+    def _contact(contact, state) -> dict | None:
+        """A collision's contact with the body named (an object, else "table")."""
+        if contact is None:
+            return None
+        return {**contact, "body": state.bodies.get(contact["body"], "table")}
+
+    def _remove(self, state, body) -> None:
+        import pybullet as p
+
+        state.bodies.pop(body, None)
+        p.removeBody(body, physicsClientId=self.client)
+
+
+_WORKER: Worker | None = None
+
+
+def _init_worker(config: SimConfig) -> None:
+    global _WORKER
+    _WORKER = Worker(config)
+
+
+def _run_in_worker(args) -> dict:
+    return _WORKER.run_scene(*args)
+
+
+# --------------------------------------------------------------------------- many scenes
+
+
+def num_scenes(config: SimConfig, num_objects_in_set: int) -> int:
+    if config.scenario == "isolated":
+        return config.trials * num_objects_in_set
+    return config.scenes
+
+
+def run(
+    config: SimConfig,
+    *,
+    workers: int = 1,
+    figures: int = 0,
+    gif: int = 0,
+    out: str | Path | None = None,
+    progress: bool = True,
+    policy: Policy | None = None,
+) -> dict:
+    """Runs every scene of ``config``; -> the results dict (see ``results``); with ``out``
+    also writes ``out/results.json``, ``out/figures/*.png`` and ``out/attempts.gif``.
+
+    ``policy`` replaces ``config.policy`` (in-process only: ``workers`` must be 1).
+    """
+    if workers < 1:
+        raise ValueError(f"--workers {workers}: must be >= 1")
+    if policy is not None and workers != 1:
+        raise ValueError("a policy object runs in this process only: use workers=1")
+    objects = object_set(config.objects, config.objects_dir)
+    n = num_scenes(config, len(objects))
+    jobs = [(i, figures, gif) for i in range(n)]
+    t0 = time.perf_counter()
+    scene_records = []
+    bar = tqdm(total=n, desc=f"sim {config.scenario}", unit="scene", disable=not progress)
+    attempts = successes = 0
+
+    def collect(rec):
+        nonlocal attempts, successes
+        scene_records.append(rec)
+        attempts += len(rec["attempts"])
+        successes += sum(a["success"] for a in rec["attempts"])
+        bar.update(1)
+        bar.set_postfix(attempts=attempts, success=f"{successes}/{attempts}")
+
+    if workers == 1:
+        worker = Worker(config, policy)
+        describe = worker.policy.describe()
+        try:
+            for job in jobs:
+                collect(worker.run_scene(*job))
+        finally:
+            worker.close()
+    else:
+        if config.policy not in ("random", "analytic") and not Path(config.policy).exists():
+            raise FileNotFoundError(f"--policy {config.policy}: no such file or folder")
+        describe = {"policy": policy_name(config.policy), "source": config.policy}
+        ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold JAX
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(config,)) as pool:
+            for rec in pool.imap(_run_in_worker, jobs):
+                collect(rec)
+    bar.close()
+    wall_s = time.perf_counter() - t0
+    images = [im for rec in scene_records for im in rec.pop("_images")][:figures]
+    frames = [f for rec in scene_records for f in rec.pop("_frames")][:gif]
+    res = results(config, scene_records, describe, wall_s=wall_s, workers=workers)
+    if out is not None:
+        write_outputs(res, out, images, frames)
+    return res
+
+
+def binomial_se(successes: int, n: int) -> float | None:
+    """Standard error of a success rate, sqrt(p (1 - p) / n); None without trials."""
+    if n == 0:
+        return None
+    p = successes / n
+    return math.sqrt(p * (1 - p) / n)
+
+
+def results(config: SimConfig, scenes: list[dict], policy: dict, wall_s: float, workers: int):
+    """The results.json content: summary, per_object, attempts, config, scenes, timing."""
+    attempts = [a for s in scenes for a in s["attempts"]]
+    n, ok = len(attempts), sum(a["success"] for a in attempts)
+    placed = sum(len(s["placed"]) for s in scenes)
+    removed = sum(s["removed"] for s in scenes)
+    per_object: dict[str, dict] = {}
+    for a in attempts:
+        key = a["object"] if a["object"] is not None else "(none)"
+        d = per_object.setdefault(key, {"attempts": 0, "successes": 0, "rate": None})
+        d["attempts"] += 1
+        d["successes"] += int(a["success"])
+    for d in per_object.values():
+        d["rate"] = d["successes"] / d["attempts"]
+    per_object = dict(sorted(per_object.items()))
+    timing_keys = ("render_s", "policy_s", "physics_s")
+    totals = {k: sum(a["timing"][k] for a in attempts) for k in timing_keys}
+    build = sum(s["build_s"] for s in scenes)
+    cfg = config.to_dict()
+    cam = config.camera
+    cfg.update(
+        policy_info=policy,
+        camera_intrinsics={**dataclasses.asdict(config.camera.camera_model()), "cam_to_base": None},
+        camera_fov_deg=cam.fov_deg,
+        camera_metres_per_px=cam.metres_per_px,
+        gripper_stroke_m=STROKE_M,
+        time_step_s=TIME_STEP,
+        scenes_run=len(scenes),
+    )
+    cfg["camera_intrinsics"]["cam_to_base"] = config.camera.camera_model().cam_to_base.tolist()
+    return {
+        "summary": {
+            "attempts": n,
+            "successes": ok,
+            "grasp_success_rate": ok / n if n else None,
+            "objects": placed,
+            "removed": removed,
+            "removed_rate": removed / placed if placed else None,
+        },
+        "per_object": per_object,
+        "attempts": attempts,
+        "config": cfg,
+        "scenes": [
+            {k: v for k, v in s.items() if k != "attempts"} | {"attempts": len(s["attempts"])}
+            for s in scenes
+        ],
+        "causes": dict(Counter(a["cause"] for a in attempts if not a["success"])),
+        "timing": {
+            "wall_s": wall_s,
+            "workers": workers,
+            "attempts_per_minute": 60 * n / wall_s if wall_s > 0 else None,
+            "scene_build_s": build,
+            **{f"{k[:-2]}_s_per_attempt": (v / n if n else None) for k, v in totals.items()},
+            "sim_s_per_attempt": (sum(a["sim_s"] for a in attempts) / n if n else None),
+        },
+    }
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+def _rate(successes: int, n: int) -> str:
+    if n == 0:
+        return "-"
+    return f"{100 * successes / n:.1f} ± {100 * binomial_se(successes, n):.1f}"
+
+
+def render_table(res: dict) -> str:
+    """Markdown: the summary, the failure causes and the per-object rates (± binomial SE)."""
+    s, cfg = res["summary"], res["config"]
+    objects = cfg["objects_dir"] or cfg["objects"]
+    lines = [
+        f"policy {cfg['policy_info']['policy']}, scenario {cfg['scenario']}, objects {objects}, "
+        f"seed {cfg['seed']}: {cfg['scenes_run']} scenes",
+        "",
+        "| attempts | successes | grasp success (%) | objects | removed | removed (%) |",
+        "| --- | --- | --- | --- | --- | --- |",
+        f"| {s['attempts']} | {s['successes']} | {_rate(s['successes'], s['attempts'])} "
+        f"| {s['objects']} | {s['removed']} | {_rate(s['removed'], s['objects'])} |",
+        "",
+        "failures: "
+        + (", ".join(f"{c} {res['causes'].get(c, 0)}" for c in CAUSES) if res["causes"] else "none"),
+        "",
+        "| object | attempts | successes | rate (%) |",
+        "| --- | --- | --- | --- |",
+    ]
+    for name, d in res["per_object"].items():
+        lines.append(
+            f"| {name} | {d['attempts']} | {d['successes']} | {_rate(d['successes'], d['attempts'])} |"
+        )
+    t = res["timing"]
+    if t["attempts_per_minute"] is not None and s["attempts"]:
+        lines += [
+            "",
+            f"{t['attempts_per_minute']:.1f} attempts / min with {t['workers']} worker(s); per "
+            f"attempt: render {1e3 * t['render_s_per_attempt']:.0f} ms, policy "
+            f"{1e3 * t['policy_s_per_attempt']:.0f} ms, physics {1e3 * t['physics_s_per_attempt']:.0f}"
+            f" ms (simulated {t['sim_s_per_attempt']:.2f} s)",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def attempt_figure(image: dict, camera: CameraConfig) -> np.ndarray:
+    """RGB and depth with the executed grasp drawn, and the side view after the lift."""
+    import cv2
+
+    from hmt_jax.figures import PRED_COLOUR, PRED_JAW_COLOUR, _colourise, _polylines
+
+    rgb = np.ascontiguousarray(image["rgb"]).copy()
+    depth = _colourise(image["depth"], camera.height_m - 0.3, camera.height_m)
+    corners = np.asarray(image["corners"])[None]
+    for panel in (rgb, depth):
+        _polylines(panel, corners, PRED_COLOUR, 2)
+        for a, b in ((1, 2), (3, 0)):
+            pa = tuple(int(v) for v in np.round(corners[0, a, ::-1]))
+            pb = tuple(int(v) for v in np.round(corners[0, b, ::-1]))
+            cv2.line(panel, pa, pb, PRED_JAW_COLOUR, 3, lineType=cv2.LINE_AA)
+    h = rgb.shape[0]
+    panels = [rgb, depth]
+    if image["side"] is not None:
+        side = image["side"]
+        panels.append(cv2.resize(side, (round(side.shape[1] * h / side.shape[0]), h)))
+    rec = image["record"]
+    verdict = "success" if rec["success"] else f"failed: {rec['cause']}"
+    title = f"scene {rec['scene']} attempt {rec['attempt']}: {rec['object']} - {verdict}"
+    body = np.concatenate(panels, axis=1)
+    head = np.full((24, body.shape[1], 3), 255, np.uint8)
+    cv2.putText(head, title, (6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+    return np.concatenate([head, body], axis=0)
+
+
+def write_outputs(res: dict, out: str | Path, images=(), frames=()) -> Path:
+    from hmt_jax.figures import save_png
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    camera = CameraConfig(**res["config"]["camera"])
+    paths = []
+    for i, image in enumerate(images):
+        paths.append(str(save_png(out / "figures" / f"attempt_{i:03d}.png", attempt_figure(image, camera))))
+    if frames:
+        import imageio.v2 as imageio
+
+        flat = [f for attempt in frames for f in attempt]
+        imageio.mimsave(out / "attempts.gif", flat, duration=1000 * 8 * TIME_STEP, loop=0)
+        paths.append(str(out / "attempts.gif"))
+    res["figures"] = paths
+    path = out / "results.json"
+    path.write_text(json.dumps(res, indent=1))
+    (out / "results.md").write_text(render_table(res))
+    return path
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def parse_args(argv=None):
+    import argparse
+
+    from hmt_jax.sim import __doc__ as doc
+
+    p = argparse.ArgumentParser(
+        prog="python -m hmt_jax.sim",
+        description=doc,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--scenario", default="isolated", choices=tuple(SCENARIOS))
+    p.add_argument("--objects", default="pybullet", help="object set: pybullet | pybullet-train")
+    p.add_argument("--objects-dir", help="a folder of <name>/model.urdf objects (wins)")
+    p.add_argument(
+        "--policy",
+        default="analytic",
+        help="random | analytic | run folder | checkpoint | model.hmt | model.onnx | weights.npz",
+    )
+    p.add_argument("--trials", type=int, default=20, help="isolated: trials per object")
+    p.add_argument("--scenes", type=int, default=10, help="other scenarios: scenes to clear")
+    p.add_argument("--num-objects", type=int, help="objects per scene (default: the scenario's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--max-failures", type=int, default=4, help="failed attempts in a row that end a scene"
+    )
+    p.add_argument("--depth-noise", action="store_true", help="the synthetic set's sensor noise")
+    p.add_argument("--workers", type=int, default=1, help="processes, one physics client each")
+    p.add_argument("--figures", type=int, default=0, help="PNGs of the first N attempts")
+    p.add_argument("--gif", type=int, default=0, help="an animation of the first N attempts")
+    p.add_argument("--out", help="write OUT/results.json (and figures)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    """``python -m hmt_jax.sim``: raises FileNotFoundError / ValueError on bad input."""
+    args = parse_args(argv)
+    for name in ("workers", "figures", "gif"):
+        if getattr(args, name) < (1 if name == "workers" else 0):
+            raise ValueError(f"--{name} {getattr(args, name)}: out of range")
+    config = SimConfig(
+        scenario=args.scenario,
+        objects=args.objects,
+        objects_dir=args.objects_dir,
+        policy=args.policy,
+        trials=args.trials,
+        scenes=args.scenes,
+        num_objects=args.num_objects,
+        seed=args.seed,
+        max_failures=args.max_failures,
+        depth_noise=args.depth_noise,
+    )
+    if (args.figures or args.gif) and not args.out:
+        raise ValueError("--figures / --gif need --out DIR")
+    res = run(
+        config,
+        workers=args.workers,
+        figures=args.figures,
+        gif=args.gif,
+        out=args.out,
+        progress=not args.quiet,
+    )
+    print(render_table(res))
+    if args.out:
+        print(f"results: {Path(args.out) / 'results.json'}", file=sys.stderr)
+    return 0
