@@ -14,6 +14,8 @@ Tables (labels of /work/shared/paper/hmt_grasp_paper.tex, numbered in source ord
 * ``skips``: with and without skip connections x D / RGB / RGB-D (Table IV, ablation_skip).
 * ``modalities``: HMT on D, RGB and RGB-D (the HMT-Grasp rows of Tables I-III).
 * ``baselines``: GG-CNN2, GR-ConvNet and HMT on the same data (Tables II-III).
+* ``sim``: policies x scenarios of the physics benchmark (``hmt_jax.sim.table``, its own
+  options: ``python -m hmt_jax.experiments sim --help``; docs/sim.md).
 
 A run folder is named by what sets it apart (``hmt_small-rgbd``, ``hmt_small-rgb-no_skips``,
 ``grconvnet_224px-d``), so tables sharing a ``--workdir`` share runs: the full HMT on RGB-D
@@ -507,6 +509,10 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["sim"]:  # simulation runs, not training runs: their own table
+        from hmt_jax.sim.table import main as sim_main
+
+        return sim_main(argv[1:])
     plan, workdir, dry_run = parse_args(argv)
     command = "python -m hmt_jax.experiments " + shlex.join(argv)
     if dry_run:

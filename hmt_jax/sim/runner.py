@@ -87,7 +87,9 @@ class Worker:
 
         self.config = config
         self.objects = object_set(config.objects, config.objects_dir)
-        self.policy = policy if policy is not None else make_policy(config.policy, gripper=config.gripper)
+        self.policy = (
+            policy if policy is not None else make_policy(config.policy, gripper=config.gripper)
+        )
         self.client = p.connect(p.DIRECT)
         self.gripper = Gripper(self.client, config.gripper)
         self.camera = config.camera.camera_model()
@@ -136,9 +138,7 @@ class Worker:
             target = int(frame.seg[min(max(r, 0), h - 1), min(max(col, 0), w - 1)])
             gif_this = gif and index < gif and k < gif
             if gif_this:
-                self.gripper.on_frame = lambda: frames[-1].append(
-                    side_view(c, size=GIF_SIZE)
-                )
+                self.gripper.on_frame = lambda: frames[-1].append(side_view(c, size=GIF_SIZE))
                 frames.append([])
             want_image = figures and index < figures and k < figures
             g = prop.grasp
@@ -394,23 +394,24 @@ def render_table(res: dict) -> str:
         f"| {s['objects']} | {s['removed']} | {_rate(s['removed'], s['objects'])} |",
         "",
         "failures: "
-        + (", ".join(f"{c} {res['causes'].get(c, 0)}" for c in CAUSES) if res["causes"] else "none"),
+        + (
+            ", ".join(f"{c} {res['causes'].get(c, 0)}" for c in CAUSES) if res["causes"] else "none"
+        ),
         "",
         "| object | attempts | successes | rate (%) |",
         "| --- | --- | --- | --- |",
     ]
     for name, d in res["per_object"].items():
-        lines.append(
-            f"| {name} | {d['attempts']} | {d['successes']} | {_rate(d['successes'], d['attempts'])} |"
-        )
+        rate = _rate(d["successes"], d["attempts"])
+        lines.append(f"| {name} | {d['attempts']} | {d['successes']} | {rate} |")
     t = res["timing"]
     if t["attempts_per_minute"] is not None and s["attempts"]:
         lines += [
             "",
             f"{t['attempts_per_minute']:.1f} attempts / min with {t['workers']} worker(s); per "
             f"attempt: render {1e3 * t['render_s_per_attempt']:.0f} ms, policy "
-            f"{1e3 * t['policy_s_per_attempt']:.0f} ms, physics {1e3 * t['physics_s_per_attempt']:.0f}"
-            f" ms (simulated {t['sim_s_per_attempt']:.2f} s)",
+            f"{1e3 * t['policy_s_per_attempt']:.0f} ms, physics "
+            f"{1e3 * t['physics_s_per_attempt']:.0f} ms (simulated {t['sim_s_per_attempt']:.2f} s)",
         ]
     return "\n".join(lines) + "\n"
 
@@ -452,7 +453,9 @@ def write_outputs(res: dict, out: str | Path, images=(), frames=()) -> Path:
     camera = CameraConfig(**res["config"]["camera"])
     paths = []
     for i, image in enumerate(images):
-        paths.append(str(save_png(out / "figures" / f"attempt_{i:03d}.png", attempt_figure(image, camera))))
+        paths.append(
+            str(save_png(out / "figures" / f"attempt_{i:03d}.png", attempt_figure(image, camera)))
+        )
     if frames:
         import imageio.v2 as imageio
 

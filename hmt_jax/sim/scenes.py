@@ -57,7 +57,9 @@ class ObjectLoadError(RuntimeError):
     pass
 
 
-def object_set(objects: str = "pybullet", objects_dir: str | Path | None = None) -> list[ObjectSpec]:
+def object_set(
+    objects: str = "pybullet", objects_dir: str | Path | None = None
+) -> list[ObjectSpec]:
     """The objects of ``--objects NAME`` or, if given, ``--objects-dir DIR``.
 
     Raises FileNotFoundError for a missing directory and ValueError for one that holds no

@@ -1,0 +1,356 @@
+"""The physics grasping benchmark (hmt_jax.sim): camera geometry, the hand, the policies,
+the clearing loop, workers, outputs and the table command. Small scenes, a few minutes."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet", reason="pybullet (the sim extra) is not installed")
+
+from conftest import SHARED  # noqa: E402
+
+from hmt_jax.predict import GraspPredictor  # noqa: E402
+from hmt_jax.sim import runner, scenes  # noqa: E402
+from hmt_jax.sim.camera import CameraConfig, render  # noqa: E402
+from hmt_jax.sim.policies import (  # noqa: E402
+    AnalyticPolicy,
+    NetworkPolicy,
+    Policy,
+    Proposal,
+    make_policy,
+    pixel_grasp,
+)
+
+BOX = (0.03, 0.08, 0.05)  # x, y, z sizes, metres: the analytic grasp closes across x
+
+BOX_URDF = """<?xml version="1.0"?>
+<robot name="box"><link name="base">
+  <contact><lateral_friction value="0.8"/></contact>
+  <inertial><mass value="0.2"/><inertia ixx="2e-4" ixy="0" ixz="0" iyy="2e-4" iyz="0" izz="2e-4"/>
+  </inertial>
+  <visual><geometry><box size="{0} {1} {2}"/></geometry>
+    <material name="red"><color rgba="0.8 0.2 0.2 1"/></material></visual>
+  <collision><geometry><box size="{0} {1} {2}"/></geometry></collision>
+</link></robot>
+"""
+
+
+@pytest.fixture()
+def box_dir(tmp_path):
+    d = tmp_path / "objects" / "box"
+    d.mkdir(parents=True)
+    (d / "model.urdf").write_text(BOX_URDF.format(*BOX))
+    return tmp_path / "objects"
+
+
+def _strip_timing(attempts):
+    return [{k: v for k, v in a.items() if k != "timing"} for a in attempts]
+
+
+class FixedPolicy(Policy):
+    """Proposes a grasp ``offset`` metres (x, y) from the first object's mask centroid, or
+    nothing with ``offset=None``."""
+
+    name = "fixed"
+
+    def __init__(self, offset=None):
+        self.offset = offset
+
+    def propose(self, obs, rng):
+        if self.offset is None:
+            return None
+        rows, cols = np.nonzero(obs.seg == obs.objects[0])
+        px = CameraConfig().metres_per_px
+        r = rows.mean() - self.offset[1] / px  # image rows run along world -y
+        c = cols.mean() + self.offset[0] / px
+        grasp = GraspPredictor.to_robot(pixel_grasp((r, c), 0.0, 60.0), obs.depth, obs.camera)[0]
+        return Proposal(grasp, (r, c), 0.0, 60.0, np.zeros((4, 2)))
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def test_camera_depth_and_deprojection_match_the_world():
+    """A box top seen at the pixel the intrinsics predict, at the right depth, and the
+    predictor's deprojection (the robot path) lands back on it."""
+    import pybullet as p
+
+    cfg = CameraConfig()
+    client = p.connect(p.DIRECT)
+    try:
+        scenes.reset_world(client)
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.02, 0.02, 0.05])
+        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[0.02, 0.02, 0.05])
+        p.createMultiBody(0, col, vis, [0.08, -0.05, 0.05])
+        frame = render(client, cfg)
+    finally:
+        p.disconnect(client)
+    r, c = cfg.world_to_pixel((0.08, -0.05, 0.1))
+    assert r > cfg.height / 2 and c > cfg.width / 2  # +x is right, -y is down the image
+    ri, ci = int(round(r)), int(round(c))
+    assert frame.depth[ri, ci] == pytest.approx(cfg.height_m - 0.1, abs=1e-3)
+    assert frame.depth[5, 5] == pytest.approx(cfg.height_m, abs=1e-3)  # the table
+    g = GraspPredictor.to_robot(pixel_grasp((r, c), 0.0, 20.0), frame.depth, cfg.camera_model())
+    np.testing.assert_allclose(g[0].position, [0.08, -0.05, 0.1], atol=1.5e-3)
+    # 20 px across the image at 0.65 m: the opening in metres from the intrinsics.
+    assert g[0].opening_m == pytest.approx(20 * (cfg.height_m - 0.1) / cfg.focal_px, rel=1e-3)
+    # The stated framing: the centred square crop spans crop_m at the table.
+    assert min(cfg.width, cfg.height) * cfg.metres_per_px == pytest.approx(cfg.crop_m)
+
+
+def test_depth_noise_option_makes_holes_and_keeps_scale():
+    import pybullet as p
+
+    cfg = CameraConfig(noise=True)
+    client = p.connect(p.DIRECT)
+    try:
+        scenes.reset_world(client)
+        frame = render(client, cfg, np.random.default_rng(0))
+        with pytest.raises(ValueError, match="rng"):
+            render(client, cfg)
+    finally:
+        p.disconnect(client)
+    valid = frame.depth > 0
+    assert 0.9 < valid.mean() < 1.0  # speckle holes, as the synthetic sensor
+    assert abs(np.median(frame.depth[valid]) - cfg.height_m) < 2e-3
+
+
+# --------------------------------------------------------------------------- execution
+
+
+def test_box_is_lifted_by_its_analytic_grasp(box_dir):
+    res = runner.run(
+        runner.SimConfig(objects_dir=str(box_dir), trials=3, policy="analytic"), progress=False
+    )
+    assert res["summary"]["attempts"] == 3
+    assert res["summary"]["successes"] == 3, res["causes"]
+    assert res["per_object"] == {"box": {"attempts": 3, "successes": 3, "rate": 1.0}}
+    for a in res["attempts"]:
+        # Across the box's 3 cm side, wherever its yaw put it.
+        assert a["grasp_world"][4] == pytest.approx(BOX[0], abs=0.006)
+        assert a["grasp_world"][2] == pytest.approx(BOX[2], abs=0.003)  # its top
+        assert a["lifted"] == ["box"]
+
+
+def test_grasp_beside_the_object_fails_with_its_cause(box_dir):
+    config = runner.SimConfig(objects_dir=str(box_dir), trials=1)
+    res = runner.run(config, policy=FixedPolicy(offset=(0.0, 0.12)), progress=False)
+    (a,) = res["attempts"]
+    assert not a["success"]
+    assert a["cause"] == "empty close"
+    assert res["summary"]["removed"] == 0
+    assert res["causes"] == {"empty close": 1}
+
+
+def test_policy_that_proposes_nothing_counts_a_no_grasp_attempt(box_dir):
+    res = runner.run(
+        runner.SimConfig(objects_dir=str(box_dir), trials=2), policy=FixedPolicy(None),
+        progress=False,
+    )  # fmt: skip
+    assert res["summary"]["attempts"] == 2
+    assert [a["cause"] for a in res["attempts"]] == ["no grasp", "no grasp"]
+    assert res["per_object"]["box"] == {"attempts": 2, "successes": 0, "rate": 0.0}
+
+
+def test_network_policy_goes_through_the_predictor(box_dir):
+    """A stub network answering in its own 32 px frame: the predictor's crop, resize and
+    deprojection must put the executed grasp on the box for it to be lifted."""
+    cfg = CameraConfig()
+    size = 32
+
+    class Stub:
+        def __call__(self, x):
+            r, c = self.target  # full-image pixels -> the network's
+            s = min(cfg.width, cfg.height)
+            r0, c0 = (cfg.height - s) // 2, (cfg.width - s) // 2
+            k = size / s
+            length = 0.05 / cfg.metres_per_px * k  # a 5 cm opening
+            grasps = np.array([[[(r - r0) * k, (c - c0) * k, self.angle, length, 4]]], np.float32)
+            q = np.zeros((1, size, size), np.float32)
+            q[0, int(grasps[0, 0, 0]), int(grasps[0, 0, 1])] = 0.9
+            corners = np.zeros((1, 1, 4, 2), np.float32)
+            return {"grasps": grasps, "corners": corners, "q": q, "angle": q, "width": q}
+
+    stub = Stub()
+    meta = {"image_size": size, "in_channels": 4, "modality": "rgbd", "num_grasps": 1}
+
+    class Aim(NetworkPolicy):
+        def propose(self, obs, rng):
+            # Where and how to aim, in full-image pixels: the analytic policy's first choice.
+            mask = obs.seg == obs.objects[0]
+            (stub.target, stub.angle, _) = next(AnalyticPolicy().grasps_on(mask, 2.0))
+            return super().propose(obs, rng)
+
+    policy = Aim(GraspPredictor(stub, meta), "stub", "stub")
+    res = runner.run(runner.SimConfig(objects_dir=str(box_dir), trials=2), policy=policy,
+                     progress=False)  # fmt: skip
+    assert res["summary"]["successes"] == 2, res["causes"]
+
+
+# --------------------------------------------------------------------------- clearing
+
+
+@pytest.fixture(scope="module")
+def light_runs():
+    """Two small light-clutter scenes cleared by the analytic policy, with 1 and 2 workers."""
+    config = runner.SimConfig(scenario="light", scenes=2, num_objects=3, seed=3)
+    one = runner.run(config, workers=1, progress=False)
+    two = runner.run(config, workers=2, progress=False)
+    return config, one, two
+
+
+def test_same_results_with_one_and_two_workers(light_runs):
+    _, one, two = light_runs
+    assert one["summary"]["attempts"] >= 4
+    assert _strip_timing(one["attempts"]) == _strip_timing(two["attempts"])
+    assert one["summary"] == two["summary"]
+    assert one["per_object"] == two["per_object"]
+    strip = lambda s: {k: v for k, v in s.items() if k != "build_s"}  # noqa: E731
+    assert [strip(s) for s in one["scenes"]] == [strip(s) for s in two["scenes"]]
+
+
+def test_clearing_a_light_scene_ends_by_the_stopping_rule(light_runs, box_dir):
+    config, one, _ = light_runs
+    for scene in one["scenes"]:
+        mine = [a for a in one["attempts"] if a["scene"] == scene["scene"]]
+        assert scene["ended"] in ("clear", "failures")
+        if scene["ended"] == "clear":
+            assert not scene["remaining"]
+            lost_later = sum(len(a.get("lost", [])) for a in mine)
+            assert scene["removed"] + lost_later == len(scene["placed"])
+        else:
+            assert scene["remaining"]
+            assert [a["success"] for a in mine[-config.max_failures :]] == [False] * 4
+        # No earlier run of failures reached the limit.
+        run = 0
+        for a in mine[:-1]:
+            run = 0 if a["success"] else run + 1
+            assert run < config.max_failures
+    # A policy that never grasps: the scene stops after exactly --max-failures attempts.
+    cfg = runner.SimConfig(scenario="light", scenes=1, num_objects=2, max_failures=2)
+    res = runner.run(cfg, policy=FixedPolicy(offset=(0.0, 0.3)), progress=False)
+    assert res["summary"]["attempts"] == 2
+    assert res["scenes"][0]["ended"] == "failures"
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_missing_or_empty_objects_dir_is_an_error_naming_it(tmp_path):
+    missing = tmp_path / "nowhere"
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        runner.main(["--objects-dir", str(missing), "--trials", "1", "--quiet"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="empty.*no <name>/model.urdf"):
+        runner.main(["--objects-dir", str(tmp_path / "empty"), "--trials", "1", "--quiet"])
+    with pytest.raises(ValueError, match="--objects 'ycb'"):
+        scenes.object_set("ycb")
+    with pytest.raises(FileNotFoundError, match="no_such_run"):
+        make_policy(str(tmp_path / "no_such_run"))
+
+
+def test_urdf_that_fails_to_load_is_skipped_and_counted(box_dir):
+    bad = box_dir / "broken"
+    bad.mkdir()
+    (bad / "model.urdf").write_text("<robot name='broken'><link name='a'><visual>")
+    res = runner.run(runner.SimConfig(objects_dir=str(box_dir), trials=1), progress=False)
+    by_scene = {s["scene"]: s for s in res["scenes"]}
+    broken = by_scene[1]  # sorted: box, broken
+    assert broken["placed"] == [] and broken["attempts"] == 0
+    assert [s["object"] for s in broken["skipped"]] == ["broken"]
+    assert "broken/model.urdf" in broken["skipped"][0]["reason"]
+    assert res["summary"]["objects"] == 1 and res["summary"]["attempts"] == 1
+
+
+def test_weights_policy_needs_the_weights_import(tmp_path):
+    weights = SHARED / "models" / "grconvnet3_cornell_rgbd_ch16.npz"
+    if not hasattr(GraspPredictor, "from_weights"):
+        fake = tmp_path / "w.npz"
+        np.savez(fake, x=np.zeros(1))
+        with pytest.raises(ValueError, match="from_weights"):
+            make_policy(str(fake))
+        pytest.skip("GraspPredictor.from_weights (the GR-ConvNet weights import) is not here")
+    if not weights.is_file():
+        pytest.skip(f"pretrained GR-ConvNet weights not found at {weights} (../shared absent)")
+    policy = make_policy(str(weights))
+    import pybullet as p
+
+    client = p.connect(p.DIRECT)
+    try:
+        scenes.reset_world(client)
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.02, 0.05, 0.03])
+        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[0.02, 0.05, 0.03])
+        body = p.createMultiBody(0, col, vis, [0.0, 0.0, 0.03])
+        frame = render(client, CameraConfig())
+    finally:
+        p.disconnect(client)
+    from hmt_jax.sim.policies import Observation
+
+    obs = Observation(frame.rgb, frame.depth, frame.seg, CameraConfig().camera_model(), [body])
+    prop = policy.propose(obs, np.random.default_rng(0))
+    assert prop is None or np.isfinite(prop.grasp.position).all()
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+def test_cli_writes_results_figures_and_gif(box_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["--objects-dir", str(box_dir), "--trials", "1", "--policy", "analytic"]
+    assert runner.main([*args, "--figures", "1", "--gif", "1", "--out", str(out), "--quiet"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert set(res) >= {"summary", "per_object", "attempts", "config"}
+    assert set(res["summary"]) == {
+        "attempts", "successes", "grasp_success_rate", "objects", "removed", "removed_rate",
+    }  # fmt: skip
+    assert set(res["per_object"]["box"]) == {"attempts", "successes", "rate"}
+    a = res["attempts"][0]
+    assert {"scene", "object", "success", "cause", "grasp_px", "grasp_world"} <= set(a)
+    assert res["config"]["policy"] == "analytic" and res["config"]["trials"] == 1
+    assert (out / "figures" / "attempt_000.png").stat().st_size > 1000
+    assert (out / "attempts.gif").stat().st_size > 1000
+    assert "| box | 1 | 1 |" in capsys.readouterr().out
+
+
+def test_experiments_sim_table_reuses_finished_cells(box_dir, tmp_path, monkeypatch):
+    from hmt_jax import experiments
+    from hmt_jax.experiments import RunConflictError
+    from hmt_jax.sim import table
+
+    work = tmp_path / "table"
+    args = ["sim", "--policies", "random,analytic", "--scenarios", "isolated"]
+    args += ["--objects-dir", str(box_dir), "--trials", "2", "--workdir", str(work)]
+    assert experiments.main(args) == 0
+    md = (work / "sim.md").read_text()
+    assert "| analytic | 100.0 ± 0.0 (2) |" in md
+    cells = json.loads((work / "sim.json").read_text())["cells"]
+    assert [(c["policy"], c["status"]) for c in cells] == [("random", "done"), ("analytic", "done")]
+
+    def no_run(*a, **k):
+        raise AssertionError("a finished cell was run again")
+
+    monkeypatch.setattr(table, "run", no_run)
+    assert experiments.main(args) == 0  # everything reused
+    with pytest.raises(RunConflictError, match="trials: 2 there, 3 here"):
+        experiments.main([*args[:-4], "--trials", "3", "--workdir", str(work)])
+
+
+def test_analytic_width_on_a_drawn_mask():
+    """The mask geometry alone: a 10 x 40 px bar turned 30 degrees is grasped at its centre
+    across its 10 px side."""
+    import cv2
+
+    mask = np.zeros((120, 120), np.uint8)
+    rect = ((60.0, 50.0), (40.0, 10.0), -30.0)  # (cx, cy), (w, h), angle: cv2 convention
+    cv2.fillPoly(mask, [np.round(cv2.boxPoints(rect)).astype(np.int32)], 1)
+    first = next(AnalyticPolicy().grasps_on(mask > 0, band_px=2.0))
+    (r, c), angle, length = first
+    assert (r, c) == pytest.approx((50.0, 60.0), abs=1.0)
+    assert length == pytest.approx(11.0, abs=2.0)
+    # The opening runs across the bar: perpendicular to its long side.
+    long_side = math.radians(30.0)  # cv2's -30 degrees in image rows-down = +30 anti-clockwise
+    assert abs(math.cos(angle - long_side)) < 0.1
