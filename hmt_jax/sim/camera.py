@@ -133,7 +133,7 @@ def render(client: int, config: CameraConfig, rng: np.random.Generator | None = 
 
 
 def side_view(
-    client: int, target=(0.0, 0.0, 0.1), size: tuple[int, int] = (320, 240), distance=0.9
+    client: int, target=(0.0, 0.0, 0.15), size: tuple[int, int] = (320, 240), distance=1.0
 ) -> np.ndarray:
     """A perspective view from the side (for figures and animations) -> (H, W, 3) uint8."""
     import pybullet as p

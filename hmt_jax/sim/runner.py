@@ -117,19 +117,20 @@ class Worker:
             if max_attempts is not None and len(attempts) >= max_attempts:
                 break
             k = len(attempts)
-            t = time.perf_counter()
+            t = _clock()
             frame = render(c, cfg.camera, noise_rng)
-            render_s = time.perf_counter() - t
+            render_s, render_cpu = _since(t)
             obs = Observation(frame.rgb, frame.depth, frame.seg, self.camera, list(state.bodies))
-            t = time.perf_counter()
+            t = _clock()
             prop = self.policy.propose(obs, policy_rng)
-            policy_s = time.perf_counter() - t
+            policy_s, policy_cpu = _since(t)
+            timing = dict(render_s=render_s, policy_s=policy_s, physics_s=0.0)
+            timing.update(render_cpu_s=render_cpu, policy_cpu_s=policy_cpu, physics_cpu_s=0.0)
             isolated_name = state.placed[0] if cfg.scenario == "isolated" else None
             record = {"scene": index, "attempt": k, "object": isolated_name, "success": False}
             if prop is None:
                 record.update(cause="no grasp", grasp_px=None, grasp_world=None)
-                record.update(sim_s=0.0, timing=dict(render_s=render_s, policy_s=policy_s))
-                record["timing"]["physics_s"] = 0.0
+                record.update(sim_s=0.0, timing=timing)
                 attempts.append(record)
                 failures += 1
                 continue
@@ -142,6 +143,7 @@ class Worker:
                 frames.append([])
             want_image = figures and index < figures and k < figures
             g = prop.grasp
+            t = _clock()
             out = self.gripper.execute(
                 g.position,
                 g.yaw,
@@ -156,9 +158,12 @@ class Worker:
             for b in out.lifted:
                 self._remove(state, b)
             removed += len(out.lifted)
-            t = time.perf_counter()
+            t_settle = time.perf_counter()
             settle_s = settle(c, state.bodies, max_s=1.0, min_s=0.1) if state.bodies else 0.0
-            physics_s = out.physics_s + time.perf_counter() - t
+            # Wall: the stepping alone; CPU: the whole execution and settling (with
+            # --figures / --gif it includes their side-view renders).
+            timing["physics_s"] = out.physics_s + time.perf_counter() - t_settle
+            timing["physics_cpu_s"] = _since(t)[1]
             lost = remove_lost(c, state)
             failures = 0 if out.success else failures + 1
             record.update(
@@ -175,7 +180,7 @@ class Worker:
                 lifted=lifted,
                 lost=lost,
                 sim_s=out.sim_s + settle_s,
-                timing=dict(render_s=render_s, policy_s=policy_s, physics_s=physics_s),
+                timing=timing,
             )
             attempts.append(record)
             if want_image:
@@ -223,6 +228,16 @@ class Worker:
         p.removeBody(body, physicsClientId=self.client)
 
 
+def _clock() -> tuple[float, float]:
+    return time.perf_counter(), time.process_time()
+
+
+def _since(start: tuple[float, float]) -> tuple[float, float]:
+    """-> (wall s, CPU s of this process, all threads) since ``start``."""
+    wall, cpu = _clock()
+    return wall - start[0], cpu - start[1]
+
+
 _WORKER: Worker | None = None
 
 
@@ -266,7 +281,7 @@ def run(
     objects = object_set(config.objects, config.objects_dir)
     n = num_scenes(config, len(objects))
     jobs = [(i, figures, gif) for i in range(n)]
-    t0 = time.perf_counter()
+    t0, cpu0, child0 = time.perf_counter(), time.process_time(), _children_cpu()
     scene_records = []
     bar = tqdm(total=n, desc=f"sim {config.scenario}", unit="scene", disable=not progress)
     attempts = successes = 0
@@ -292,17 +307,33 @@ def run(
             raise FileNotFoundError(f"--policy {config.policy}: no such file or folder")
         describe = {"policy": policy_name(config.policy), "source": config.policy}
         ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold JAX
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(config,)) as pool:
+        pool = ctx.Pool(workers, initializer=_init_worker, initargs=(config,))
+        try:
             for rec in pool.imap(_run_in_worker, jobs):
                 collect(rec)
+            pool.close()
+        except BaseException:
+            pool.terminate()
+            raise
+        finally:
+            pool.join()  # reaped workers' CPU time shows in RUSAGE_CHILDREN
     bar.close()
     wall_s = time.perf_counter() - t0
+    cpu_s = time.process_time() - cpu0 + _children_cpu() - child0
     images = [im for rec in scene_records for im in rec.pop("_images")][:figures]
     frames = [f for rec in scene_records for f in rec.pop("_frames")][:gif]
     res = results(config, scene_records, describe, wall_s=wall_s, workers=workers)
+    res["timing"]["cpu_s"] = cpu_s
     if out is not None:
         write_outputs(res, out, images, frames)
     return res
+
+
+def _children_cpu() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
 
 
 def binomial_se(successes: int, n: int) -> float | None:
@@ -328,7 +359,8 @@ def results(config: SimConfig, scenes: list[dict], policy: dict, wall_s: float, 
     for d in per_object.values():
         d["rate"] = d["successes"] / d["attempts"]
     per_object = dict(sorted(per_object.items()))
-    timing_keys = ("render_s", "policy_s", "physics_s")
+    timing_keys = ("render_s", "policy_s", "physics_s", "render_cpu_s", "policy_cpu_s")
+    timing_keys += ("physics_cpu_s",)
     totals = {k: sum(a["timing"][k] for a in attempts) for k in timing_keys}
     build = sum(s["build_s"] for s in scenes)
     cfg = config.to_dict()
@@ -423,7 +455,8 @@ def attempt_figure(image: dict, camera: CameraConfig) -> np.ndarray:
     from hmt_jax.figures import PRED_COLOUR, PRED_JAW_COLOUR, _colourise, _polylines
 
     rgb = np.ascontiguousarray(image["rgb"]).copy()
-    depth = _colourise(image["depth"], camera.height_m - 0.3, camera.height_m)
+    height = np.where(image["depth"] > 0, camera.height_m - image["depth"], np.nan)
+    depth = _colourise(height, 0.0, 0.25)  # height above the table, 0-25 cm
     corners = np.asarray(image["corners"])[None]
     for panel in (rgb, depth):
         _polylines(panel, corners, PRED_COLOUR, 2)

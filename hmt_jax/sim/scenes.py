@@ -258,7 +258,7 @@ def build_scene(
             body = load(spec, orn)
             if body is None:
                 continue
-            place_on(client, body, x, y, _top(client, state.bodies, body) + 0.03, orn)
+            place_on(client, body, x, y, _top(client, state.bodies, body, x, y) + 0.02, orn)
             settle_s += settle(client, state.bodies, max_s=1.0, min_s=0.3)
     elif scenario == "packed":
         settle_s += _pack(client, chosen, rng, load, yaw_quat)
@@ -277,7 +277,7 @@ def build_scene(
             x, y = rng.uniform(-0.04, 0.04, size=2)
             body = load(spec, orn)
             if body is not None:
-                place_on(client, body, x, y, _top(client, state.bodies, body) + 0.01, orn)
+                place_on(client, body, x, y, _top(client, state.bodies, body, x, y) + 0.01, orn)
         settle_s += settle(client, state.bodies, max_s=3.0)
         for w in walls:
             p.removeBody(w, physicsClientId=client)
@@ -288,12 +288,22 @@ def build_scene(
     return state
 
 
-def _top(client, bodies, exclude) -> float:
-    """Highest point of the bodies already placed (0: the table), metres."""
+def _top(client, bodies, body, x: float, y: float) -> float:
+    """Highest point (0: the table), metres, of the bodies already placed whose bounding box
+    overlaps ``body``'s footprint centred at (x, y): where it can be dropped from without
+    starting inside one of them, and from no higher."""
     import pybullet as p
 
-    tops = [p.getAABB(b, physicsClientId=client)[1][2] for b in bodies if b != exclude]
-    return max([0.0, *tops])
+    lo, hi = p.getAABB(body, physicsClientId=client)
+    hx, hy = (hi[0] - lo[0]) / 2, (hi[1] - lo[1]) / 2
+    top = 0.0
+    for b in bodies:
+        if b == body:
+            continue
+        blo, bhi = p.getAABB(b, physicsClientId=client)
+        if blo[0] < x + hx and bhi[0] > x - hx and blo[1] < y + hy and bhi[1] > y - hy:
+            top = max(top, bhi[2])
+    return top
 
 
 def _pack(client, chosen, rng, load, yaw_quat) -> float:
