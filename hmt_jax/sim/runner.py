@@ -531,6 +531,14 @@ def parse_args(argv=None):
         "--max-failures", type=int, default=4, help="failed attempts in a row that end a scene"
     )
     p.add_argument("--depth-noise", action="store_true", help="the synthetic set's sensor noise")
+    p.add_argument(
+        "--camera-crop",
+        type=float,
+        default=CameraConfig.crop_m,
+        help="metres the network's square input spans at the table (default: the synthetic "
+        "set's 0.448)",
+    )
+    p.add_argument("--camera-height", type=float, default=CameraConfig.height_m)
     p.add_argument("--workers", type=int, default=1, help="processes, one physics client each")
     p.add_argument("--figures", type=int, default=0, help="PNGs of the first N attempts")
     p.add_argument("--gif", type=int, default=0, help="an animation of the first N attempts")
@@ -556,6 +564,7 @@ def main(argv=None) -> int:
         seed=args.seed,
         max_failures=args.max_failures,
         depth_noise=args.depth_noise,
+        camera=CameraConfig(height_m=args.camera_height, crop_m=args.camera_crop),
     )
     if (args.figures or args.gif) and not args.out:
         raise ValueError("--figures / --gif need --out DIR")
