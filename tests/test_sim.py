@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -185,7 +186,7 @@ def test_network_policy_goes_through_the_predictor(box_dir):
             (stub.target, stub.angle, _) = next(AnalyticPolicy().grasps_on(mask, 2.0))
             return super().propose(obs, rng)
 
-    policy = Aim(GraspPredictor(stub, meta), "stub", "stub")
+    policy = Aim(GraspPredictor(stub, meta), "stub", "stub", warm_up=False)
     res = runner.run(runner.SimConfig(objects_dir=str(box_dir), trials=2), policy=policy,
                      progress=False)  # fmt: skip
     assert res["summary"]["successes"] == 2, res["causes"]
@@ -327,6 +328,8 @@ def test_experiments_sim_table_reuses_finished_cells(box_dir, tmp_path, monkeypa
     assert experiments.main(args) == 0
     md = (work / "sim.md").read_text()
     assert "| analytic | 100.0 ± 0.0 (2) |" in md
+    assert "| isolated: object | random | analytic |" in md  # the paper's per-object layout
+    assert re.search(r"\| box \| [0-2]/2 \| 2/2 \|", md)
     cells = json.loads((work / "sim.json").read_text())["cells"]
     assert [(c["policy"], c["status"]) for c in cells] == [("random", "done"), ("analytic", "done")]
 

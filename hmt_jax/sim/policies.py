@@ -260,10 +260,18 @@ def world_to_pixel(xyz: np.ndarray, camera: CameraModel) -> tuple[np.ndarray, np
 class NetworkPolicy(Policy):
     """A ``GraspPredictor``: its best grasp with valid depth, in metres via the camera."""
 
-    def __init__(self, predictor: GraspPredictor, name: str, source: str):
+    def __init__(self, predictor: GraspPredictor, name: str, source: str, warm_up: bool = True):
+        import time
+
         self.predictor = predictor
         self.name = name
         self.source = source
+        self.warmup_s = None
+        if warm_up:  # compile now, so that per-attempt latencies are the network's
+            t = time.perf_counter()
+            s = predictor.size
+            predictor.predict(rgb=np.zeros((s, s, 3), np.uint8), depth=np.ones((s, s), np.float32))
+            self.warmup_s = time.perf_counter() - t
 
     def propose(self, obs, rng):
         grasps = self.predictor.predict(rgb=obs.rgb, depth=obs.depth)
@@ -274,6 +282,7 @@ class NetworkPolicy(Policy):
         return {
             "policy": self.name,
             "source": self.source,
+            "warmup_s": self.warmup_s,
             **{k: meta.get(k) for k in ("model", "preset", "modality", "image_size")},
         }
 

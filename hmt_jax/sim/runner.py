@@ -426,9 +426,8 @@ def render_table(res: dict) -> str:
         f"| {s['objects']} | {s['removed']} | {_rate(s['removed'], s['objects'])} |",
         "",
         "failures: "
-        + (
-            ", ".join(f"{c} {res['causes'].get(c, 0)}" for c in CAUSES) if res["causes"] else "none"
-        ),
+        + (", ".join(f"{c} {res['causes'].get(c, 0)}" for c in CAUSES) if res["causes"] else "none")
+        + f"; attempts per scene {s['attempts'] / max(len(res['scenes']), 1):.1f}",
         "",
         "| object | attempts | successes | rate (%) |",
         "| --- | --- | --- | --- |",

@@ -65,6 +65,7 @@ def _cell(res: dict | None) -> dict:
         "grasp_success_se": binomial_se(s["successes"], s["attempts"]),
         "removed_se": binomial_se(s["removed"], s["objects"]),
         "causes": res.get("causes", {}),
+        "per_object": res["per_object"],
     }
 
 
@@ -109,6 +110,21 @@ def render_markdown(table: dict) -> str:
     clutter = [k for k in cols if k != "isolated"]
     if clutter:
         out += ["", *grid("objects removed", "removed_rate", "removed_se", "objects", clutter)]
+    done = [at[r, "isolated"] for r in rows if at.get((r, "isolated"), {}).get("status") == "done"]
+    if done:
+        # The paper's isolated table: one row per object, one column per policy.
+        names = sorted({name for c in done for name in c["per_object"]})
+        out += [
+            "",
+            "| isolated: object | " + " | ".join(c["policy"] for c in done) + " |",
+            "| --- | " + " | ".join("---" for _ in done) + " |",
+        ]
+        for name in names:
+            vals = []
+            for c in done:
+                d = c["per_object"].get(name)
+                vals.append(f"{d['successes']}/{d['attempts']}" if d else "-")
+            out.append(f"| {name} | " + " | ".join(vals) + " |")
     return "\n".join(out) + "\n"
 
 
