@@ -293,7 +293,10 @@ def test_weights_policy_needs_the_weights_import(tmp_path):
 
     obs = Observation(frame.rgb, frame.depth, frame.seg, CameraConfig().camera_model(), [body])
     prop = policy.propose(obs, np.random.default_rng(0))
-    assert prop is None or np.isfinite(prop.grasp.position).all()
+    assert prop is not None  # a box alone on a table: the Cornell network finds a grasp
+    assert np.isfinite(prop.grasp.position).all() and 0 < prop.grasp.opening_m < 0.3
+    r, c = prop.center
+    assert 0 <= r < frame.depth.shape[0] and 0 <= c < frame.depth.shape[1]
 
 
 # --------------------------------------------------------------------------- outputs

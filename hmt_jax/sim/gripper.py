@@ -4,8 +4,8 @@
 ``franka_panda/panda.urdf`` (meshes by absolute path) with one change: each finger travels
 70 mm instead of 40 mm, a 140 mm stroke like the Robotiq 2F-140 of the lab benchmark this
 follows, so that objects up to 12 cm wide (most YCB objects, nearly every ``random_urdfs``
-object) can be grasped top-down; the Panda's own 80 mm would rule out the soup and meat
-cans. A fixed constraint to the world moves the hand as a free body (no arm, no IK).
+object) can be grasped top-down; the Panda's own 80 mm would rule out the meat and
+coffee cans. A fixed constraint to the world moves the hand as a free body (no arm, no IK).
 
 ``Gripper.execute`` runs one top-down grasp (``GripperConfig`` holds every number):
 
