@@ -12,8 +12,6 @@ import pytest
 
 pytest.importorskip("pybullet", reason="pybullet (the sim extra) is not installed")
 
-from hmt_jax.testing import SHARED  # noqa: E402
-
 from hmt_jax.predict import GraspPredictor  # noqa: E402
 from hmt_jax.sim import runner, scenes  # noqa: E402
 from hmt_jax.sim.camera import CameraConfig, render  # noqa: E402
@@ -25,6 +23,7 @@ from hmt_jax.sim.policies import (  # noqa: E402
     make_policy,
     pixel_grasp,
 )
+from hmt_jax.testing import SHARED  # noqa: E402
 
 BOX = (0.03, 0.08, 0.05)  # x, y, z sizes, metres: the analytic grasp closes across x
 
@@ -267,14 +266,17 @@ def test_urdf_that_fails_to_load_is_skipped_and_counted(box_dir):
     assert res["summary"]["objects"] == 1 and res["summary"]["attempts"] == 1
 
 
-def test_weights_policy_needs_the_weights_import(tmp_path):
+def test_cli_reports_bad_input_in_one_line(tmp_path, capsys):
+    from hmt_jax import cli
+
+    rc = cli.run(runner.main, ["--policy", str(tmp_path / "nope.npz"), "--quiet"], prog="sim")
+    err = capsys.readouterr().err
+    assert rc == 2 and "sim: error: --policy" in err and "nope.npz" in err
+    assert "Traceback" not in err
+
+
+def test_weights_policy_predicts_a_grasp_on_a_box():
     weights = SHARED / "models" / "grconvnet3_cornell_rgbd_ch16.npz"
-    if not hasattr(GraspPredictor, "from_weights"):
-        fake = tmp_path / "w.npz"
-        np.savez(fake, x=np.zeros(1))
-        with pytest.raises(ValueError, match="from_weights"):
-            make_policy(str(fake))
-        pytest.skip("GraspPredictor.from_weights (the GR-ConvNet weights import) is not here")
     if not weights.is_file():
         pytest.skip(f"pretrained GR-ConvNet weights not found at {weights} (../shared absent)")
     policy = make_policy(str(weights))

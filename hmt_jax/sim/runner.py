@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from hmt_jax import cli
 from hmt_jax.sim.camera import CameraConfig, render, side_view
 from hmt_jax.sim.gripper import CAUSES, STROKE_M, Gripper, GripperConfig
 from hmt_jax.sim.policies import Observation, Policy, make_policy, policy_name
@@ -543,6 +544,7 @@ def parse_args(argv=None):
     p.add_argument("--gif", type=int, default=0, help="an animation of the first N attempts")
     p.add_argument("--out", help="write OUT/results.json (and figures)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    cli.add_debug_flag(p)
     return p.parse_args(argv)
 
 
