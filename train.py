@@ -26,6 +26,7 @@ from hmt_jax.config import (
     LR_SCHEDULES,
     MODALITIES,
     MODELS,
+    PRESETS,
     SCAN_IMPLS,
     SPLITS,
     Config,
@@ -51,7 +52,7 @@ def parse_command(argv=None) -> tuple[Config, str, dict]:
     p.add_argument("--fold", type=int, help="train only this fold (0-based) of --folds")
     p.add_argument("--folds", type=int, help="k of k-fold cross-validation (1: one split)")
     p.add_argument("--model", choices=MODELS)
-    p.add_argument("--preset", choices=("paper", "small", "tiny"))
+    p.add_argument("--preset", choices=PRESETS)
     p.add_argument(
         "--scan-impl", choices=SCAN_IMPLS, help="selective-scan implementation (default auto)"
     )

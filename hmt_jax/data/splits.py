@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-SPLIT_KINDS = ("image", "object")
+from hmt_jax.config import SPLITS as SPLIT_KINDS
 
 
 def _take(perm: np.ndarray, folds: int, fold: int, val_fraction: float) -> tuple:

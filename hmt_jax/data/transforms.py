@@ -42,7 +42,7 @@ import dataclasses
 import cv2
 import numpy as np
 
-MODALITIES = {"d": 1, "rgb": 3, "rgbd": 4}
+from hmt_jax.config import MODALITY_CHANNELS as MODALITIES  # modality -> channels
 
 
 @dataclasses.dataclass(frozen=True)

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from hmt_jax.config import PRESET_IMAGE_SIZE, PRESETS
 from hmt_jax.models.common import linear, torch_default_bias_init, torch_default_kernel_init
 from hmt_jax.models.conv import ConvBNAct, DoubleConv
 from hmt_jax.models.swin import PatchMerging, SwinTransformerBlock
@@ -117,7 +118,6 @@ class HMTConfig:
             "paper": {},
             "small": dict(base_width=16, vss_depths=(1, 1, 1, 1)),
             "tiny": dict(
-                image_size=64,
                 base_width=16,
                 window_size=4,
                 head_dim=8,
@@ -126,12 +126,10 @@ class HMTConfig:
                 d_state=4,
             ),
         }
-        if name not in presets:
-            raise ValueError(f"unknown HMT preset {name!r}; choose from {sorted(presets)}")
-        return cls(**{**presets[name], **overrides})
-
-
-PRESETS = ("paper", "small", "tiny")
+        if name not in PRESETS:
+            raise ValueError(f"unknown HMT preset {name!r}; choose from {sorted(PRESETS)}")
+        # The input sizes are hmt_jax.config's, so a Config knows them without building a model.
+        return cls(**{"image_size": PRESET_IMAGE_SIZE[name], **presets[name], **overrides})
 
 
 class HMTStage(nnx.Module):
