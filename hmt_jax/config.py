@@ -59,6 +59,10 @@ IOU_MODES = ("raster", "polygon")
 LR_SCHEDULES = ("constant", "cosine")
 # hmt_jax.models.loss.LOSS_WEIGHTINGS: "mean" (the paper's), "positive" (ours, see loss.py).
 LOSS_WEIGHTINGS = ("mean", "positive")
+# The network's width output is the gripper opening / WIDTH_SCALE px (targets clip the opening
+# to [0, WIDTH_SCALE] first): 150, as the reference's post-processing (its released GR-ConvNets
+# trained with 112). The default of Config.width_scale and of every width_scale argument.
+WIDTH_SCALE = 150.0
 # Config fields passed to HMTConfig unchanged (train.py: --no-cnn, --no-transformer, ...).
 ABLATIONS = ("use_cnn", "use_transformer", "use_mamba", "use_skips")
 
@@ -117,9 +121,8 @@ class Config:
     num_grasps: int = 1  # top-k predicted grasps per image (top-1 is the protocol).
     iou_mode: str = "raster"
     iou_threshold: float = 0.25
-    # The network's width output is opening / width_scale px (targets clip to [0, s] first):
-    # ours 150, as the reference's post-processing; its released models trained with 112.
-    width_scale: float = 150.0
+    # The network's width output is opening / width_scale px (see WIDTH_SCALE).
+    width_scale: float = WIDTH_SCALE
     # Checkpoints.
     checkpoint_every_steps: int = 0  # 0: at the end of every epoch only.
     keep_checkpoints: int = 3

@@ -29,6 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from hmt_jax.config import WIDTH_SCALE
 from hmt_jax.grasp.geometry import angle_difference, grasp_to_points, points_to_grasp
 from hmt_jax.grasp.iou import rect_iou
 
@@ -86,7 +87,7 @@ def failure_cause(
 
 
 def positive_pixel_errors(
-    angle: np.ndarray, width: np.ndarray, target: np.ndarray, width_scale: float = 150.0
+    angle: np.ndarray, width: np.ndarray, target: np.ndarray, width_scale: float = WIDTH_SCALE
 ) -> dict:
     """angle, width (N, H, W) post-processed maps (rad, px); target (N, H, W, 4) training
     targets -> angle and opening errors over the target's grasp pixels."""
@@ -105,7 +106,7 @@ def positive_pixel_errors(
     }
 
 
-def _target_figure(rgb, target, width_scale=150.0) -> np.ndarray:
+def _target_figure(rgb, target, width_scale=WIDTH_SCALE) -> np.ndarray:
     """The target maps in :func:`grasp_figure`'s layout (quality, angle, width)."""
     from hmt_jax.figures import grasp_figure
 

@@ -1,5 +1,8 @@
 """Evaluate trained checkpoints: grasp accuracy per fold and overall, latency, figures.
 
+``evaluate.py``'s driver: loads the run's checkpoints and data and writes the report; the
+scoring is ``hmt_jax.evaluation``'s.
+
 ``evaluate(workdir_or_checkpoint, ...)`` is what ``evaluate.py`` calls. A run folder written
 by ``train.py`` holds ``config.json`` and either ``best/`` or ``fold_k/best/`` per fold; each
 fold's best checkpoint is scored on that fold's validation split (rebuilt from the same seed,
@@ -19,7 +22,12 @@ from tqdm.auto import tqdm
 
 from hmt_jax.checkpoints import load_model
 from hmt_jax.config import Config
-from hmt_jax.evaluation import aggregate_folds, evaluate_batches, maps_from_prediction
+from hmt_jax.evaluation import (
+    aggregate_folds,
+    evaluate_config,
+    maps_from_prediction,
+    protocol_summary,
+)
 from hmt_jax.figures import grasp_figure, save_png
 from hmt_jax.files import atomic_write_text
 from hmt_jax.grasp.geometry import grasp_to_points
@@ -110,14 +118,11 @@ def evaluate(
         data = make_task(config, workdir=path if path.is_dir() else path.parent)
         fwd = nnx.jit(lambda m, x: m(x))
         with tqdm(total=data.val_size, desc=f"evaluate fold {fold}", unit="img") as bar:
-            result = evaluate_batches(
+            result = evaluate_config(
                 lambda x, fwd=fwd, model=model: fwd(model, x),
                 data.eval_batches(pad_to_multiple=config.eval_batch_size),
-                num_grasps=config.num_grasps,
-                iou_mode=config.iou_mode,
-                iou_threshold=config.iou_threshold,
+                config,
                 progress=bar,
-                width_scale=config.width_scale,
             )
         per_fold.append({"fold": fold, "checkpoint": str(ckpt), **result.summary()})
         if latency is None:
@@ -129,13 +134,7 @@ def evaluate(
         **aggregate_folds(per_fold),
         "latency": latency,
         "figures": fig_paths,
-        "protocol": {
-            "num_grasps": config.num_grasps,
-            "iou_mode": config.iou_mode,
-            "iou_threshold": config.iou_threshold,
-            "angle_threshold_deg": 30,
-            "width_scale": config.width_scale,
-        },
+        "protocol": protocol_summary(config),
     }
     atomic_write_text(out_dir / "eval_report.json", json.dumps(report, indent=2))
     return report

@@ -33,9 +33,8 @@ import numpy as np
 from flax import nnx
 from tqdm.auto import tqdm
 
-from hmt_jax.config import Config
-from hmt_jax.evaluation import aggregate_folds, evaluate_batches
-from hmt_jax.grasp.postprocess import WIDTH_SCALE
+from hmt_jax.config import WIDTH_SCALE, Config
+from hmt_jax.evaluation import aggregate_folds, evaluate_config, protocol_summary
 
 PROTOCOLS = ("default", "reference")
 # One jitted forward for every call: networks of the same architecture share its programs.
@@ -138,14 +137,11 @@ def evaluate_weights(
     else:
         data, names = _default_data(config, subset, out_dir)
     with tqdm(total=data.val_size, desc=f"evaluate {Path(weights).name}", unit="img") as bar:
-        result = evaluate_batches(
+        result = evaluate_config(
             lambda x: _forward(net, x),
             data.eval_batches(pad_to_multiple=config.eval_batch_size),
-            num_grasps=config.num_grasps,
-            iou_mode=config.iou_mode,
-            iou_threshold=config.iou_threshold,
+            config,
             progress=bar,
-            width_scale=config.width_scale,
         )
     fold = {"fold": None, "checkpoint": str(weights), **result.summary()}
     report = {
@@ -158,14 +154,7 @@ def evaluate_weights(
         **aggregate_folds([fold]),
         "latency": measure_latency(net, config, repeats=5, warmup=1),
         "figures": _figures(net, config, data, figures, out_dir) if figures else [],
-        "protocol": {
-            "name": protocol,
-            "num_grasps": config.num_grasps,
-            "iou_mode": config.iou_mode,
-            "iou_threshold": config.iou_threshold,
-            "angle_threshold_deg": 30,
-            "width_scale": config.width_scale,
-        },
+        "protocol": {"name": protocol, **protocol_summary(config)},
         "per_image": per_image_records(result, names),
     }
     (out_dir / "eval_report.json").write_text(json.dumps(report, indent=2))

@@ -1,5 +1,8 @@
 """Grasp-detection evaluation of a model over evaluation batches (the rectangle metric).
 
+The scoring itself, for any predict function and batches (training's validation uses it);
+``hmt_jax.evaluate_lib`` is ``evaluate.py``'s driver around it (checkpoints, reports, figures).
+
 A prediction is correct when one of its top-k grasps (k = 1 by the protocol) has an angle
 within 30 degrees of some ground-truth rectangle and a Jaccard index above 0.25 with it,
 scored by ``hmt_jax.grasp`` exactly as GR-ConvNet's ``calculate_iou_match`` does
@@ -26,7 +29,7 @@ class EvalResult:
     max_iou: np.ndarray  # (N, k) best IoU of each predicted grasp
     grasps: np.ndarray  # (N, k, 5) [row, col, angle, length, width], NaN-padded
     index: np.ndarray  # (N,) dataset index of each image
-    latency_ms: float | None = None  # median forward time per batch / batch size
+    latency_ms: float | None = None  # median of a batch's forward time / its unpadded images
 
     @property
     def accuracy(self) -> float:
@@ -96,9 +99,11 @@ def evaluate_batches(
     for batch in batches:
         t0 = time.perf_counter()
         pred = jax.block_until_ready(predict_fn(batch["image"]))
-        times.append((time.perf_counter() - t0) / len(batch["image"]))
+        elapsed = time.perf_counter() - t0
         pred = np.asarray(pred)
         valid = np.asarray(batch.get("valid", np.ones(len(pred), bool)))
+        if valid.any():  # per real image: padding rows cost time but are not images
+            times.append(elapsed / int(valid.sum()))
         s, m, g = score_predictions(
             pred[valid],
             np.asarray(batch["gt_points"])[valid],
@@ -123,8 +128,33 @@ def evaluate_batches(
         max_iou=np.concatenate(ious),
         grasps=np.concatenate(grasps),
         index=np.concatenate(index),
-        latency_ms=1e3 * float(np.median(steady)),
+        latency_ms=1e3 * float(np.median(steady)) if steady else None,
     )
+
+
+def evaluate_config(predict_fn, batches: Iterable[dict], config, progress=None) -> EvalResult:
+    """:func:`evaluate_batches` with the protocol settings of ``config`` (a
+    ``hmt_jax.config.Config``: num_grasps, iou_mode, iou_threshold, width_scale)."""
+    return evaluate_batches(
+        predict_fn,
+        batches,
+        num_grasps=config.num_grasps,
+        iou_mode=config.iou_mode,
+        iou_threshold=config.iou_threshold,
+        progress=progress,
+        width_scale=config.width_scale,
+    )
+
+
+def protocol_summary(config) -> dict:
+    """The evaluation protocol of ``config`` as the evaluation reports record it."""
+    return {
+        "num_grasps": config.num_grasps,
+        "iou_mode": config.iou_mode,
+        "iou_threshold": config.iou_threshold,
+        "angle_threshold_deg": 30,
+        "width_scale": config.width_scale,
+    }
 
 
 def gather_results(result: EvalResult, shard: tuple[int, int]) -> EvalResult:

@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from hmt_jax.config import WIDTH_SCALE
 from hmt_jax.files import atomic_write_bytes
 
 GT_COLOUR = (0, 200, 0)  # RGB
@@ -55,7 +56,7 @@ def grasp_figure(rgb, q, angle, width, pred_points, gt_points=None, title: str =
         rgb,
         _colourise(q, 0.0, 1.0),
         _colourise(angle, -np.pi / 2, np.pi / 2, cv2.COLORMAP_HSV),
-        _colourise(width, 0.0, 150.0),
+        _colourise(width, 0.0, WIDTH_SCALE),
     ]
     labels = ["grasps" + (f" {title}" if title else ""), "quality", "angle", "width"]
     out = []

@@ -9,9 +9,8 @@ numpy/scipy step on the robot. Everything is jit-able with a symbolic batch dime
   op is used: on GPUs XLA runs float32 convolutions in TF32 by default (~1e-3 error), and
   the symmetric order makes mirror-image pixels bit-equal, as they are in scipy, so
   symmetric ties stay ties. scipy accumulates each pass in float64 and rounds to float32;
-  we stay in float32, so the maps differ by a few float32 ulps (measured on the reference
-  fixture: 2.2e-7 of the input's scale for q, 3.2e-7 for angle and width; a-priori bound
-  ``QUALITY_EPS_SCALE`` = 2**-19 of the scale).
+  we stay in float32, so the maps differ by a few float32 ulps (a-priori bound
+  ``QUALITY_EPS_SCALE`` = 2**-19 of the input's scale).
 - ``detect_grasps`` is exactly ``peak_local_max(q, min_distance, threshold_abs, num_peaks)``
   on the maps it is given: plateau maxima of a (2d+1)² window clipped to the image (scipy's
   ``mode="nearest"``), no peak at all in a trivial image (every pixel a window maximum), a
@@ -22,12 +21,10 @@ numpy/scipy step on the robot. Everything is jit-able with a symbolic batch dime
 The only divergence is therefore in q: where two pixels that decide a peak differ by less
 than the float32 error (about 1e-7 of the scale), scipy's float64 filtering and ours can
 rank them differently, and the grasp moves (to a neighbour on a flat top, or to another peak
-of almost equal quality). Measured
-(``benchmarks/eval_bench.py --agreement``): top-1 and top-5 positions agree on all 24 maps of
-the reference fixture and on 885 + 3000 synthetic maps; the maps where some comparison is
-within the error bound, the only ones that can disagree, are 0 of 24 and ~1% of the
-synthetic ones (docs/evaluation.md, "In-graph post-processing (exports)"). NaN/inf maps:
-unspecified. Reported accuracies come from the numpy evaluator or ``detect_grasps_exact``.
+of almost equal quality). How often that happens, and the maps' measured distance from
+scipy's, are in docs/evaluation.md, "In-graph post-processing (exports)" (measured by
+``benchmarks/eval_bench.py --agreement``). NaN/inf maps: unspecified. Reported accuracies
+come from the numpy evaluator or ``detect_grasps_exact``.
 
 ``detect_grasps_exact`` is the fast evaluator: the float32 q from here plus
 ``hmt_jax.grasp.fast``'s certification gives the reference's peaks provably exactly.
@@ -40,9 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from hmt_jax.grasp import fast
-from hmt_jax.grasp.postprocess import MIN_DISTANCE, THRESHOLD_ABS, gaussian_weights
+from hmt_jax.grasp.postprocess import MIN_DISTANCE, THRESHOLD_ABS, WIDTH_SCALE, gaussian_weights
 
-WIDTH_SCALE = 150.0
 # |q_float32 - q_scipy| <= QUALITY_EPS_SCALE * max|pos| per image, for the sigma-2 filter of
 # ``gaussian_filter``, in any summation order, with or without FMA: a pass rounds each of its 9
 # terms 3 times (float32 weight, pair sum, product) and sums them with 8 roundings (11u of the

@@ -50,7 +50,7 @@ from hmt_jax.checkpoints import (
 )
 from hmt_jax.cli import RunError
 from hmt_jax.config import Config
-from hmt_jax.evaluation import EvalResult, aggregate_folds, evaluate_batches, gather_results
+from hmt_jax.evaluation import EvalResult, aggregate_folds, evaluate_config, gather_results
 from hmt_jax.files import atomic_write_text
 from hmt_jax.models.loss import grasp_loss_terms
 from hmt_jax.workdir import claim_workdir, truncate_metrics
@@ -311,14 +311,11 @@ def _evaluate(fold: _Fold, state) -> EvalResult:
             return fold.predict(local, image)
 
         pad = config.eval_batch_size
-    result = evaluate_batches(
+    result = evaluate_config(
         predict_fn,
         # Every batch padded to the full size: one compiled shape for the whole evaluation.
         fold.data.eval_batches(pad_to_multiple=pad, shard=shard),
-        num_grasps=config.num_grasps,
-        iou_mode=config.iou_mode,
-        iou_threshold=config.iou_threshold,
-        width_scale=config.width_scale,
+        config,
     )
     return gather_results(result, shard)
 

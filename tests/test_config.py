@@ -12,6 +12,7 @@ from hmt_jax.config import (
     PRESETS,
     SCAN_IMPLS,
     SPLITS,
+    WIDTH_SCALE,
     Config,
 )
 
@@ -58,3 +59,16 @@ def test_other_modules_use_the_config_lists():
     assert {n: HMTConfig.preset(n).image_size for n in PRESETS} == PRESET_IMAGE_SIZE
     assert transforms.MODALITIES is MODALITY_CHANNELS
     assert splits.SPLIT_KINDS is SPLITS
+
+
+def test_the_width_scale_is_defined_once():
+    from hmt_jax import grasp_jax
+    from hmt_jax.data import pipeline, synthetic
+    from hmt_jax.grasp import postprocess, targets
+
+    assert Config().width_scale == WIDTH_SCALE == 150.0
+    for module in (grasp_jax, postprocess, targets):
+        assert module.WIDTH_SCALE is WIDTH_SCALE
+    assert synthetic.MAX_OPENING_PX == WIDTH_SCALE
+    assert pipeline.GraspTask.width_scale == WIDTH_SCALE
+    assert set(pipeline.TASK_FIELDS) <= {f for f in Config.__dataclass_fields__}

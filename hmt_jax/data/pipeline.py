@@ -33,6 +33,7 @@ import grain
 import numpy as np
 import tensorflow_datasets as tfds
 
+from hmt_jax.config import WIDTH_SCALE, Config
 from hmt_jax.data import builders, splits, transforms
 from hmt_jax.grasp.targets import training_targets
 from hmt_jax.parallel import primary_first, process_shard
@@ -63,7 +64,9 @@ class IndexedSource(grain.sources.RandomAccessDataSource):
 class TrainTransform(grain.transforms.RandomMap):
     """Decoded example -> {"image", "target"} with a random protocol rotation and zoom."""
 
-    def __init__(self, protocol: transforms.Protocol, modality: str, width_scale: float = 150.0):
+    def __init__(
+        self, protocol: transforms.Protocol, modality: str, width_scale: float = WIDTH_SCALE
+    ):
         self.protocol = protocol
         self.modality = modality
         self.width_scale = width_scale
@@ -151,7 +154,7 @@ def train_dataset(
     num_workers: int = 0,
     num_threads: int | None = None,
     shard: tuple[int, int] = (0, 1),
-    width_scale: float = 150.0,
+    width_scale: float = WIDTH_SCALE,
 ) -> grain.IterDataset:
     """Shuffled (every epoch), augmented, batched train stream; ``num_epochs=None``: endless.
 
@@ -221,7 +224,7 @@ class GraspTask:
     eval_batch_size: int
     num_workers: int = 0
     num_threads: int | None = None
-    width_scale: float = 150.0  # width targets: clip(opening, 0, s) / s
+    width_scale: float = WIDTH_SCALE  # width targets: clip(opening, 0, s) / s
     split_report: dict = dataclasses.field(default_factory=dict)
     build_summary: dict = dataclasses.field(default_factory=dict)
     # Per record, from the build: "image_id", "object_id", "groups" (see builders.GraspBuilder).
@@ -307,34 +310,38 @@ def default_data_dir(workdir: str | Path | None = None) -> Path:
     return Path("~/tensorflow_datasets").expanduser()
 
 
+# The Config fields that make_task reads.
+TASK_FIELDS = (
+    "dataset",
+    "dataset_config",
+    "data_dir",
+    "manual_dir",
+    "modality",
+    "split",
+    "folds",
+    "fold",
+    "val_fraction",
+    "image_size",
+    "zoom",
+    "train_scenes",
+    "num_workers",
+    "batch_size",
+    "eval_batch_size",
+    "seed",
+    "width_scale",
+)
+
+
 def make_task(config=None, *, workdir: str | Path | None = None, **overrides) -> GraspTask:
     """Build (if needed), load and split the dataset a run configuration asks for.
 
-    ``config`` is any object with the fields of ``hmt_jax.config.Config`` (dataset,
-    dataset_config, data_dir, manual_dir, modality, split, folds, fold, val_fraction,
-    image_size, zoom, train_scenes, num_workers, batch_size, eval_batch_size, seed,
-    width_scale); ``overrides`` replace them.
+    ``config`` is any object with (some of) the :data:`TASK_FIELDS` of
+    ``hmt_jax.config.Config``; a missing field (or ``config=None``) takes Config's default,
+    and ``overrides`` replace them.
     """
-    fields = dict(
-        dataset="synthetic_grasp",
-        dataset_config=None,
-        data_dir=None,
-        manual_dir=None,
-        modality="rgbd",
-        split="image",
-        folds=1,
-        fold=None,
-        val_fraction=0.1,
-        image_size=224,
-        zoom=None,
-        train_scenes=0,
-        num_workers=0,
-        batch_size=8,
-        eval_batch_size=8,
-        seed=0,
-        width_scale=150.0,
-    )
-    cfg = {k: getattr(config, k, v) if config is not None else v for k, v in fields.items()}
+    defaults = Config()
+    source = defaults if config is None else config
+    cfg = {k: getattr(source, k, getattr(defaults, k)) for k in TASK_FIELDS}
     cfg.update(overrides)
     name = cfg["dataset"]
     data_dir = Path(cfg["data_dir"]).expanduser() if cfg["data_dir"] else default_data_dir(workdir)

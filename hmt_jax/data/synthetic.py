@@ -24,10 +24,11 @@ import dataclasses
 import cv2
 import numpy as np
 
+from hmt_jax.config import WIDTH_SCALE
 from hmt_jax.grasp.geometry import grasp_to_points
 
 PX_METRES = 0.002  # 224 px ~ 45 cm of table
-MAX_OPENING_PX = 150.0  # the width normalisation of the training targets (GR-ConvNet)
+MAX_OPENING_PX = WIDTH_SCALE  # the width normalisation of the training targets (GR-ConvNet)
 SHAPES = ("box", "cylinder", "ellipse", "bar")
 
 

@@ -23,7 +23,9 @@ import functools
 import numpy as np
 from scipy import ndimage
 
-WIDTH_SCALE = 150.0  # the reference's post_process multiplies the width output by 150
+# The reference's post_process multiplies the width output by 150 (hmt_jax.config).
+from hmt_jax.config import WIDTH_SCALE
+
 MIN_DISTANCE = 20
 THRESHOLD_ABS = 0.2
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from hmt_jax.config import WIDTH_SCALE
 from hmt_jax.grasp.geometry import grasp_to_points, points_to_grasp
 from hmt_jax.grasp.raster import (
     _convex_setup,
@@ -24,8 +25,6 @@ from hmt_jax.grasp.raster import (
     polygon_pixels_reference,
     row_spans,
 )
-
-WIDTH_SCALE = 150.0
 
 
 def _as_sets(points) -> np.ndarray:
