@@ -35,83 +35,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from hmt_jax import cli
+from hmt_jax.config import WIDTH_SCALE
 from hmt_jax.files import atomic_output
 
-FORMAT_VERSION = 1
-
-
-def normalisation_info(modality: str) -> dict:
-    """How to build the network input, for users of an export without hmt_jax."""
-    return {
-        "channels": {"rgbd": ["depth", "R", "G", "B"], "rgb": ["R", "G", "B"], "d": ["depth"]}[
-            modality
-        ],
-        "depth": "metres; minus its mean over the image, clipped to [-1, 1]",
-        "rgb": "uint8 / 255, minus its mean over all pixels and channels",
-        "crop": "centred square crop of side min(H, W), resized to image_size",
-    }
-
-
-def inference_fn(
-    model, num_grasps: int = 1, scan_impl: str | None = None, width_scale: float = 150.0
-):
-    """model (eval mode) -> pure function image -> dict of maps and grasps (see module doc).
-
-    ``width_scale``: the factor the network's width output is multiplied by to give the
-    opening in px (``Config.width_scale``: the scale it was trained with).
-
-    ``scan_impl`` (a ``hmt_jax.ops.IMPLS`` name) replaces the model's selective-scan
-    implementation in the traced copy only; every impl computes the same recurrence, and the
-    ONNX export needs one that converts (``hmt_jax.export_onnx``).
-    """
-    from flax import nnx
-
-    from hmt_jax import grasp_jax
-
-    graphdef, state = nnx.split(model)
-
-    def infer(image):
-        m = nnx.merge(graphdef, state)
-        if scan_impl is not None:
-            for _, module in nnx.iter_modules(m):
-                if hasattr(module, "scan_impl"):
-                    module.scan_impl = scan_impl
-        pred = m(image)  # (B, S, S, 4)
-        q, angle, width = grasp_jax.post_process(pred, width_scale)
-        grasps = grasp_jax.detect_grasps(q, angle, width, num_peaks=num_grasps)
-        return {
-            "q": q,
-            "angle": angle,
-            "width": width,
-            "grasps": grasps,
-            "corners": grasp_jax.grasp_corners(grasps),
-        }
-
-    return infer
-
-
-def model_meta(config, num_grasps: int, batch: str) -> dict:
-    """What a loader needs besides the program, shared by the .hmt and .onnx exports: input
-    size, channels and their normalisation, top-k, model, and the outputs' layouts with
-    ``batch`` naming the leading axis."""
-    return {
-        "format_version": FORMAT_VERSION,
-        "image_size": config.image_size,
-        "in_channels": config.in_channels,
-        "modality": config.modality,
-        "num_grasps": num_grasps,
-        "model": config.model,
-        "preset": config.preset,
-        "width_scale": getattr(config, "width_scale", 150.0),
-        "normalisation": normalisation_info(config.modality),
-        "outputs": {
-            "q": f"({batch},S,S)",
-            "angle": f"({batch},S,S) rad",
-            "width": f"({batch},S,S) px",
-            "grasps": f"({batch},k,5) row,col,angle,length,width",
-            "corners": f"({batch},k,4,2)",
-        },
-    }
+# Re-exported: the traced function and its meta, shared with the ONNX export.
+from hmt_jax.inference import FORMAT_VERSION, inference_fn, model_meta, normalisation_info
 
 
 def exportable_scan_impl(model) -> str | None:
@@ -148,9 +76,9 @@ def export_model(
     ``scan_impl``: None keeps the model's selective scan where it serialises and traces what
     ``auto`` picks among the serialisable ones (``fused`` on CPU) in place of ``auto`` and
     ``native``; an ``hmt_jax.ops.IMPLS`` name traces that one. ``"native"`` embeds the C++
-    CPU kernel as a custom call (batch-1 inference of the paper preset: 380 instead of 523 ms
-    on the machine of docs/deploy.md): CPU only, so ``platforms`` must be ``("cpu",)``, and
-    the loading process builds the kernel with its C++ compiler (``load_exported`` does).
+    CPU kernel as a custom call (faster on CPU; docs/deploy.md has the timings): CPU only, so
+    ``platforms`` must be ``("cpu",)``, and the loading process builds the kernel with its
+    C++ compiler (``load_exported`` does).
     """
     from hmt_jax.ops import IMPLS
 
@@ -172,7 +100,7 @@ def export_model(
         checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in scan_native.TARGETS]
         meta_scan["native_kernel_abi"] = scan_native.KERNEL_ABI
     model.eval()
-    width_scale = getattr(config, "width_scale", 150.0)
+    width_scale = getattr(config, "width_scale", WIDTH_SCALE)
     fn = jax.jit(inference_fn(model, num_grasps, scan_impl=impl, width_scale=width_scale))
     (b,) = jax.export.symbolic_shape("b")
     spec = jax.ShapeDtypeStruct(
@@ -337,4 +265,11 @@ if __name__ == "__main__":
     sys.exit(cli.run(main, prog="python -m hmt_jax.export"))
 
 
-__all__ = ["export_model", "inference_fn", "load_exported"]
+__all__ = [
+    "FORMAT_VERSION",
+    "export_model",
+    "inference_fn",
+    "load_exported",
+    "model_meta",
+    "normalisation_info",
+]

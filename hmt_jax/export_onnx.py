@@ -2,7 +2,8 @@
 
     python -m hmt_jax.export --checkpoint runs/synthetic_grasp/best --out model.onnx
 
-The ``.onnx`` file holds the same program as the ``.hmt`` export (``hmt_jax.export``)::
+The ``.onnx`` file holds the same program (``hmt_jax.inference``) as the ``.hmt`` export
+(``hmt_jax.export``)::
 
     image (batch, S, S, C) float32, already normalised
       -> q, angle, width (batch, S, S) smoothed maps, grasps (batch, k, 5) NaN-padded,
@@ -43,7 +44,9 @@ from pathlib import Path
 
 import numpy as np
 
+from hmt_jax.config import WIDTH_SCALE
 from hmt_jax.files import atomic_write_bytes
+from hmt_jax.inference import inference_fn, model_meta
 
 OUTPUTS = ("q", "angle", "width", "grasps", "corners")
 META_KEY = "hmt_meta"
@@ -113,8 +116,6 @@ def convert(model, config, num_grasps: int = 1, batch: int = 1, scan_impl=DEFAUL
     float32 input."""
     from jax2onnx import to_onnx
 
-    from hmt_jax.export import inference_fn
-
     if scan_impl not in ONNX_SCAN_IMPLS:
         raise ValueError(
             f"scan_impl {scan_impl!r} does not convert to ONNX; choose from {ONNX_SCAN_IMPLS}"
@@ -122,7 +123,7 @@ def convert(model, config, num_grasps: int = 1, batch: int = 1, scan_impl=DEFAUL
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
     model.eval()
-    width_scale = getattr(config, "width_scale", 150.0)
+    width_scale = getattr(config, "width_scale", WIDTH_SCALE)
     infer = inference_fn(model, num_grasps, scan_impl=scan_impl, width_scale=width_scale)
 
     def fn(image):
@@ -151,8 +152,6 @@ def export_onnx(
     scan_impl: str = DEFAULT_SCAN_IMPL,
 ) -> Path:
     """Writes ``inference_fn(model)`` as the ONNX file ``out`` (see the module docstring)."""
-    from hmt_jax.export import model_meta
-
     proto = convert(model, config, num_grasps, batch, scan_impl)
     meta = {**model_meta(config, num_grasps, "batch"), "batch": batch, "scan_impl": scan_impl}
     entry = proto.metadata_props.add()

@@ -31,6 +31,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from hmt_jax.config import WIDTH_SCALE
+
 
 @dataclasses.dataclass(frozen=True)
 class CameraModel:
@@ -167,7 +169,7 @@ class GraspPredictor:
         import jax
 
         from hmt_jax.checkpoints import load_model
-        from hmt_jax.export import inference_fn, normalisation_info
+        from hmt_jax.inference import inference_fn, normalisation_info
 
         model, config = load_model(path)
         fn = jax.jit(inference_fn(model, num_grasps, width_scale=config.width_scale))
@@ -186,7 +188,7 @@ class GraspPredictor:
         cls,
         path: str | Path,
         model: str = "grconvnet",
-        width_scale: float = 150.0,
+        width_scale: float = WIDTH_SCALE,
         num_grasps: int = 1,
         image_size: int = 224,
     ) -> GraspPredictor:
@@ -200,7 +202,7 @@ class GraspPredictor:
         network's input side (224, what it was trained at; any multiple of 4 runs)."""
         import jax
 
-        from hmt_jax.export import inference_fn, normalisation_info
+        from hmt_jax.inference import inference_fn, normalisation_info
         from hmt_jax.weights import load_weights_model
 
         net, config, _ = load_weights_model(

@@ -1,0 +1,89 @@
+"""The inference function the exports trace, and the meta that describes it to a loader.
+
+``inference_fn(model)`` is image -> {"q", "angle", "width", "grasps", "corners"} (network,
+then ``hmt_jax.grasp_jax``'s post-processing and top-k), traced by the ``.hmt`` export
+(``hmt_jax.export``), the ONNX export (``hmt_jax.export_onnx``) and
+``hmt_jax.predict.GraspPredictor``. ``model_meta`` is the part of the exports' meta they
+share. Both export modules import it (and not each other); flax and the post-processing are
+imported only when ``inference_fn`` is called, so importing this costs nothing.
+"""
+
+from __future__ import annotations
+
+from hmt_jax.config import WIDTH_SCALE
+
+FORMAT_VERSION = 1
+
+
+def normalisation_info(modality: str) -> dict:
+    """How to build the network input, for users of an export without hmt_jax."""
+    return {
+        "channels": {"rgbd": ["depth", "R", "G", "B"], "rgb": ["R", "G", "B"], "d": ["depth"]}[
+            modality
+        ],
+        "depth": "metres; minus its mean over the image, clipped to [-1, 1]",
+        "rgb": "uint8 / 255, minus its mean over all pixels and channels",
+        "crop": "centred square crop of side min(H, W), resized to image_size",
+    }
+
+
+def inference_fn(
+    model, num_grasps: int = 1, scan_impl: str | None = None, width_scale: float = WIDTH_SCALE
+):
+    """model (eval mode) -> pure function image -> dict of maps and grasps (see module doc).
+
+    ``width_scale``: the factor the network's width output is multiplied by to give the
+    opening in px (``Config.width_scale``: the scale it was trained with).
+
+    ``scan_impl`` (a ``hmt_jax.ops.IMPLS`` name) replaces the model's selective-scan
+    implementation in the traced copy only; every impl computes the same recurrence, and the
+    ONNX export needs one that converts (``hmt_jax.export_onnx``).
+    """
+    from flax import nnx
+
+    from hmt_jax import grasp_jax
+
+    graphdef, state = nnx.split(model)
+
+    def infer(image):
+        m = nnx.merge(graphdef, state)
+        if scan_impl is not None:
+            for _, module in nnx.iter_modules(m):
+                if hasattr(module, "scan_impl"):
+                    module.scan_impl = scan_impl
+        pred = m(image)  # (B, S, S, 4)
+        q, angle, width = grasp_jax.post_process(pred, width_scale)
+        grasps = grasp_jax.detect_grasps(q, angle, width, num_peaks=num_grasps)
+        return {
+            "q": q,
+            "angle": angle,
+            "width": width,
+            "grasps": grasps,
+            "corners": grasp_jax.grasp_corners(grasps),
+        }
+
+    return infer
+
+
+def model_meta(config, num_grasps: int, batch: str) -> dict:
+    """What a loader needs besides the program, shared by the .hmt and .onnx exports: input
+    size, channels and their normalisation, top-k, model, and the outputs' layouts with
+    ``batch`` naming the leading axis."""
+    return {
+        "format_version": FORMAT_VERSION,
+        "image_size": config.image_size,
+        "in_channels": config.in_channels,
+        "modality": config.modality,
+        "num_grasps": num_grasps,
+        "model": config.model,
+        "preset": config.preset,
+        "width_scale": getattr(config, "width_scale", WIDTH_SCALE),
+        "normalisation": normalisation_info(config.modality),
+        "outputs": {
+            "q": f"({batch},S,S)",
+            "angle": f"({batch},S,S) rad",
+            "width": f"({batch},S,S) px",
+            "grasps": f"({batch},k,5) row,col,angle,length,width",
+            "corners": f"({batch},k,4,2)",
+        },
+    }
