@@ -1,7 +1,7 @@
 """Why a trained model fails: failure causes, train vs validation, angle and opening errors.
 
     python -m hmt_jax.diagnose --workdir runs/synthetic_grasp --figures 8
-    python -m hmt_jax.diagnose --checkpoint runs/x/best --train-examples 0 --out /tmp/diag
+    python -m hmt_jax.diagnose --checkpoint runs/x/best --train-examples 0 --out runs/x/diagnosis
 
 On one checkpoint (default: the run's ``best``), scores the validation split and the first
 ``--train-examples`` training examples (un-augmented, as evaluation sees them) and writes

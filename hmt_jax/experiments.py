@@ -8,7 +8,7 @@ from the runs' ``report.json``::
     python -m hmt_jax.experiments skips --dataset cornell --manual-dir ~/data/cornell
     python -m hmt_jax.experiments baselines --dataset-config heavy --budget 0.2
 
-Tables (labels of /work/shared/paper/hmt_grasp_paper.tex, numbered in source order):
+Tables (labels of ../shared/paper/hmt_grasp_paper.tex, numbered in source order):
 
 * ``components``: the seven CNN / Transformer / Mamba subsets (Table V, ablation_components).
 * ``skips``: with and without skip connections x D / RGB / RGB-D (Table IV, ablation_skip).
