@@ -51,8 +51,8 @@ PRESETS = tuple(PRESET_IMAGE_SIZE)
 # The selective-scan implementations (hmt_jax.ops.IMPLS, and "auto"), named here so that a
 # bad --scan-impl is refused before the dataset is built (tests check the two agree).
 SCAN_IMPLS = ("auto", "reference", "associative", "chunked", "fused", "native", "pallas")
-MODALITIES = ("rgbd", "rgb", "d")
-MODALITY_CHANNELS = {"rgbd": 4, "rgb": 3, "d": 1}
+MODALITY_CHANNELS = {"rgbd": 4, "rgb": 3, "d": 1}  # channels: depth, R, G, B
+MODALITIES = tuple(MODALITY_CHANNELS)
 SPLITS = ("image", "object")
 MODELS = ("hmt", "grconvnet", "ggcnn2")
 IOU_MODES = ("raster", "polygon")

@@ -39,7 +39,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from hmt_jax import cli
-from hmt_jax.config import DATASET_DEFAULTS, LR_SCHEDULES, MODALITIES, SPLITS, Config
+from hmt_jax.config import DATASET_DEFAULTS, LR_SCHEDULES, MODALITIES, PRESETS, SPLITS, Config
 from hmt_jax.files import atomic_write_text
 from hmt_jax.workdir import RESUMABLE_CHANGES, config_differences
 
@@ -474,7 +474,7 @@ def parse_args(argv=None):
     p.add_argument("--folds", type=int)
     p.add_argument("--fold", type=int, help="only this fold of --folds")
     p.add_argument("--val-fraction", type=float)
-    p.add_argument("--preset", choices=("paper", "small", "tiny"))
+    p.add_argument("--preset", choices=PRESETS)
     p.add_argument("--image-size", type=int)
     p.add_argument("--scan-impl")
     p.add_argument("--epochs", type=int, help="before --budget (default: the dataset's)")
