@@ -58,6 +58,8 @@ LEVERS: dict[str, dict] = {
     "positive_nozoom_12r_tiny224": dict(**_P, epochs=12, preset="tiny", image_size=224),
     "positive_nozoom_12r_grconvnet": dict(**_P, epochs=12, model="grconvnet"),
     "positive_nozoom_12r_ggcnn2": dict(**_P, epochs=12, model="ggcnn2"),
+    "positive_nozoom_12r_lr2e-3_ggcnn2": dict(**_P, epochs=12, lr=2e-3, model="ggcnn2"),
+    "positive_nozoom_12r_lr2e-3_grconvnet": dict(**_P, epochs=12, lr=2e-3, model="grconvnet"),
     "reference_grconvnet": dict(model="grconvnet"),
     "reference_ggcnn2": dict(model="ggcnn2"),
 }

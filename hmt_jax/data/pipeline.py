@@ -36,7 +36,6 @@ import tensorflow_datasets as tfds
 from hmt_jax.config import WIDTH_SCALE, Config
 from hmt_jax.data import builders, splits, transforms
 from hmt_jax.grasp.targets import training_targets
-from hmt_jax.parallel import primary_first, process_shard
 
 EVAL_POINTS_MULTIPLE = 8
 
@@ -244,6 +243,8 @@ class GraspTask:
         self, num_epochs: int | None = None, seed: int = 0, shard: tuple[int, int] | None = None
     ) -> grain.IterDataset:
         """This process's part of the train stream (``shard`` default: the JAX process's)."""
+        from hmt_jax import parallel
+
         return train_dataset(
             self.source if self.train_source is None else self.train_source,
             self.train_indices,
@@ -254,7 +255,7 @@ class GraspTask:
             seed=seed,
             num_workers=self.num_workers,
             num_threads=self.num_threads,
-            shard=process_shard() if shard is None else shard,
+            shard=parallel.process_shard() if shard is None else shard,
             width_scale=self.width_scale,
         )
 
@@ -345,7 +346,9 @@ def make_task(config=None, *, workdir: str | Path | None = None, **overrides) ->
     cfg.update(overrides)
     name = cfg["dataset"]
     data_dir = Path(cfg["data_dir"]).expanduser() if cfg["data_dir"] else default_data_dir(workdir)
-    with primary_first("data.prepare"):  # multi-host: built once, by process 0
+    from hmt_jax import parallel  # jax: not imported by the jax-free predictor's transforms
+
+    with parallel.primary_first("data.prepare"):  # multi-host: built once, by process 0
         builder = builders.prepare(name, data_dir, cfg["manual_dir"], cfg["dataset_config"])
     meta = builder.info.metadata
     n = builder.info.splits[builders.DEFAULT_SPLIT].num_examples
