@@ -166,22 +166,10 @@ class GraspPredictor:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, num_grasps: int = 1) -> GraspPredictor:
-        import jax
-
         from hmt_jax.checkpoints import load_model
-        from hmt_jax.inference import inference_fn, normalisation_info
 
         model, config = load_model(path)
-        fn = jax.jit(inference_fn(model, num_grasps, width_scale=config.width_scale))
-        meta = {
-            "image_size": config.image_size,
-            "in_channels": config.in_channels,
-            "modality": config.modality,
-            "num_grasps": num_grasps,
-            "normalisation": normalisation_info(config.modality),
-            "width_scale": config.width_scale,
-        }
-        return cls(lambda x: {k: np.asarray(v) for k, v in fn(x).items()}, meta)
+        return cls._from_model(model, config, num_grasps)
 
     @classmethod
     def from_weights(
@@ -200,15 +188,21 @@ class GraspPredictor:
         (``clip(width, 0, 112) / 112``); 150 (the default) reproduces the reference's
         post-processing, which overstates their openings by 150 / 112. ``image_size``: the
         network's input side (224, what it was trained at; any multiple of 4 runs)."""
-        import jax
-
-        from hmt_jax.inference import inference_fn, normalisation_info
         from hmt_jax.weights import load_weights_model
 
         net, config, _ = load_weights_model(
             path, model, width_scale=width_scale, image_size=image_size
         )
-        fn = jax.jit(inference_fn(net, num_grasps, width_scale=config.width_scale))
+        return cls._from_model(net, config, num_grasps, model=model, weights=str(path))
+
+    @classmethod
+    def _from_model(cls, model, config, num_grasps: int, **extra_meta) -> GraspPredictor:
+        """A predictor calling ``model`` jitted in-process (``config``: its ``Config``)."""
+        import jax
+
+        from hmt_jax.inference import inference_fn, normalisation_info
+
+        fn = jax.jit(inference_fn(model, num_grasps, width_scale=config.width_scale))
         meta = {
             "image_size": config.image_size,
             "in_channels": config.in_channels,
@@ -216,8 +210,7 @@ class GraspPredictor:
             "num_grasps": num_grasps,
             "normalisation": normalisation_info(config.modality),
             "width_scale": config.width_scale,
-            "model": model,
-            "weights": str(path),
+            **extra_meta,
         }
         return cls(lambda x: {k: np.asarray(v) for k, v in fn(x).items()}, meta)
 
