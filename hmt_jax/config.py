@@ -43,6 +43,18 @@ DATASET_DEFAULTS: dict[str, dict[str, Any]] = {
         folds=1,
         val_fraction=0.1,
     ),
+    # Physics-labelled benchmark scenes (data/sim_grasp): the synthetic set's budget, so the
+    # two train alike; --split object keeps each object (isolated) or object pool (clutter)
+    # on one side.
+    "sim_grasp": dict(
+        lr=1e-3,
+        lr_schedule="cosine",
+        batch_size=8,
+        epochs=6,
+        max_steps_per_epoch=50,
+        folds=1,
+        val_fraction=0.1,
+    ),
 }
 
 # The HMT presets' input sizes (hmt_jax.models.hmt.HMTConfig.preset); baselines take any.

@@ -38,7 +38,7 @@ log = logging.getLogger(__name__)
 
 REPO = Path(__file__).resolve().parents[2]
 DATA_DIR = REPO / "data"  # the builders' folder in the repository
-BUILDERS = ("synthetic_grasp", "cornell", "jacquard", "ocid_grasp")
+BUILDERS = ("synthetic_grasp", "cornell", "jacquard", "ocid_grasp", "sim_grasp")
 DEFAULT_SPLIT = "train"  # every builder writes one split; train/val come from hmt_jax.data.splits
 
 

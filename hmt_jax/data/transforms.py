@@ -23,6 +23,8 @@ Protocols (:data:`PROTOCOLS`), after the GR-ConvNet data loaders the paper's bas
   ground-truth centre, resized to 224, so that every annotated object of the cluttered scene
   stays in view; same draws about the window centre.
 - ``synthetic_grasp``: the whole 224 image, same draws about its centre.
+- ``sim_grasp``: the whole 480 x 480 benchmark frame resized to 224 (as ``GraspPredictor``
+  crops and resizes the simulated camera's frames), same draws about its centre.
 
 Evaluation uses k = 0, z = 1. Differences from the reference, on purpose: one resampling
 instead of rotate-crop-zoom-resize in sequence (the reference resamples up to three times),
@@ -68,6 +70,8 @@ PROTOCOLS = {
     "synthetic_grasp": Protocol(
         "synthetic_grasp", window=None, centre_on_gt=False, rotate_about_gt=False
     ),
+    # The benchmark camera's 480 x 480 square, resized to the input as a robot's frames are.
+    "sim_grasp": Protocol("sim_grasp", window=None, centre_on_gt=False, rotate_about_gt=False),
 }
 
 

@@ -1,0 +1,226 @@
+"""sim_grasp: tabletop scenes of the PyBullet benchmark with physically tried grasp labels.
+
+Every rectangle was executed by the benchmark's simulated Panda hand in a copy of the
+settled scene: successes are ``grasps``, failures ``negatives`` (with their cause). The
+generation is ``hmt_jax.data.sim_grasp`` (see its docstring); README.md lists the features.
+
+Configs: ``isolated`` (one object per scene), ``light`` (5, default), ``moderate`` (10),
+``heavy`` (20), ``smoke`` (3 small scenes, tests); ``<config>-<N>`` builds the first N
+scenes of a config (a quick look, or a smoke run of training). Objects: the benchmark's
+``pybullet-train`` set, or ``<name>/model.urdf`` folders in the manual dir. Build::
+
+    from hmt_jax.data import prepare
+    prepare("sim_grasp", data_dir="~/tensorflow_datasets", config="light", workers=2)
+    prepare("sim_grasp", data_dir="~/tfds_ycb", manual_dir="../shared/data/ycb_objects")
+
+Generation runs in ``workers`` processes (default: every core) and is resumable: each scene
+is written to ``<data_dir>/downloads/sim_grasp_work/...`` as soon as it is done, and a
+rerun after an interruption only generates the scenes that are missing there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import multiprocessing
+import os
+import pickle
+import time
+from pathlib import Path
+
+import numpy as np
+import tensorflow_datasets as tfds
+
+from hmt_jax.data import features
+from hmt_jax.data import sim_grasp as sg
+from hmt_jax.data.builders import GraspBuilder
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class SimGraspConfig(tfds.core.BuilderConfig):
+    gen: sg.GenConfig | None = None
+
+
+def _config(name: str, description: str) -> SimGraspConfig:
+    return SimGraspConfig(name=name, description=description, gen=sg.config_for(name))
+
+
+_WORKER: sg.SceneWorker | None = None  # one per generating process
+
+
+def _init_worker(cfg: sg.GenConfig, objects_dir: str | None) -> None:
+    global _WORKER
+    _WORKER = sg.SceneWorker(cfg, objects_dir)
+
+
+def _generate(index: int) -> dict:
+    return _WORKER.generate(index)
+
+
+def _save(path: Path, result: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_bytes(pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL))
+    os.replace(tmp, path)  # atomic: an interrupted write leaves no half scene behind
+
+
+class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
+    """Benchmark scenes (RGB, depth in metres, segmentation) with physics-tried rectangles."""
+
+    VERSION = tfds.core.Version("1.0.0")
+    RELEASE_NOTES = {"1.0.0": "First release."}
+    BUILDER_CONFIGS = [
+        _config("light", "Light clutter: 5 objects per scene, 1000 scenes."),
+        _config("isolated", "One object per scene, 2 scenes per training object."),
+        _config("moderate", "Moderate clutter: 10 objects per scene, 500 scenes."),
+        _config("heavy", "Heavy clutter: 20 objects per scene, 300 scenes."),
+        _config("smoke", "3 scenes of 2 objects, a few trials each (tests)."),
+    ]
+    DEFAULT_CONFIG_NAME = "light"
+    MANUAL_DOWNLOAD_INSTRUCTIONS = (
+        "Optional. Without a manual dir the scenes use the benchmark's pybullet-train objects "
+        "(pybullet_data). To build on other objects, pass a folder of <name>/model.urdf "
+        "object folders (the YCB layout of ../shared/data/ycb_objects) as the manual dir, "
+        "and a data dir of its own (the configs have the same names)."
+    )
+
+    def __init__(self, *args, config=None, workers: int | None = None, **kwargs):
+        if isinstance(config, str) and config not in {c.name for c in self.BUILDER_CONFIGS}:
+            gen = sg.config_for(config)  # "<config>-<N>": the first N scenes (or ValueError)
+            config = SimGraspConfig(
+                name=gen.name, description=f"The first {gen.num_scenes} scenes of {gen.base}.",
+                gen=gen,
+            )  # fmt: skip
+        self.workers = workers if workers is not None else (os.cpu_count() or 1)
+        if self.workers < 1:
+            raise ValueError(f"sim_grasp: workers {self.workers}: must be >= 1")
+        super().__init__(*args, config=config, **kwargs)
+
+    def _info(self) -> tfds.core.DatasetInfo:
+        from hmt_jax.sim.gripper import CAUSES
+
+        return self.dataset_info_from_configs(
+            features=tfds.features.FeaturesDict(
+                {
+                    "image_id": tfds.features.Text(),
+                    "scene_index": np.int32,
+                    # The scene's object (isolated) or object pool (clutter): see README.md.
+                    "object_id": np.int32,
+                    "rgb": tfds.features.Image(shape=(None, None, 3)),
+                    "depth": features.depth_feature(),
+                    "depth_valid": features.valid_feature(),
+                    "mask": tfds.features.Image(shape=(None, None, 1)),
+                    "grasps": tfds.features.Tensor(shape=(None, 4, 2), dtype=np.float32),
+                    "grasp_object": tfds.features.Tensor(shape=(None,), dtype=np.int32),
+                    "grasp_world": tfds.features.Tensor(shape=(None, 5), dtype=np.float32),
+                    "negatives": tfds.features.Tensor(shape=(None, 4, 2), dtype=np.float32),
+                    "negative_object": tfds.features.Tensor(shape=(None,), dtype=np.int32),
+                    "negative_world": tfds.features.Tensor(shape=(None, 5), dtype=np.float32),
+                    "negative_cause": tfds.features.Tensor(shape=(None,), dtype=np.int32),
+                    "object_name": tfds.features.Sequence(tfds.features.Text()),
+                    "object_number": tfds.features.Tensor(shape=(None,), dtype=np.int32),
+                }
+            ),
+            metadata=tfds.core.MetadataDict(
+                causes=list(CAUSES), jaw_sizes_m=list(sg.JAW_SIZES_M), image_size=sg.IMAGE_SIZE
+            ),
+            disable_shuffling=True,  # record order = scene order (see hmt_jax.data.builders)
+        )
+
+    def _objects_dir(self, dl_manager) -> str | None:
+        """The manual dir when one was given (tfds' default ``downloads/manual`` only when it
+        holds something), else None: the pybullet-train objects."""
+        manual = getattr(dl_manager, "_manual_dir", None)
+        default = Path(dl_manager.download_dir) / "manual"
+        if manual is None:
+            return None
+        manual = Path(manual)
+        if manual == default and not (manual.is_dir() and any(manual.iterdir())):
+            return None
+        return str(manual)
+
+    def _split_generators(self, dl_manager):
+        objects_dir = self._objects_dir(dl_manager)
+        gen = self.builder_config.gen
+        specs = sg.train_objects(objects_dir)  # raises naming a bad manual dir
+        work = (
+            Path(dl_manager.download_dir)
+            / "sim_grasp_work"
+            / f"{gen.family}_seed{gen.seed}_{sg.objects_digest(specs)}_v{self.VERSION}"
+        )
+        self._objects = (objects_dir, specs)
+        return {"train": self._generate_examples(work)}
+
+    def _run_pending(self, work: Path, pending: list[int]) -> None:
+        gen = self.builder_config.gen
+        objects_dir = self._objects[0]
+        workers = min(self.workers, len(pending))
+        t0 = time.perf_counter()
+        if workers <= 1:
+            worker = sg.SceneWorker(gen, objects_dir)
+            results = map(worker.generate, pending)
+            pool = None
+        else:
+            # Not fork: a forked physics client or OpenCV thread pool can hang in the child.
+            ctx = multiprocessing.get_context("spawn")
+            pool = ctx.Pool(workers, initializer=_init_worker, initargs=(gen, objects_dir))
+            results = pool.imap_unordered(_generate, pending)
+            worker = None
+        try:
+            for done, r in enumerate(results, 1):
+                _save(work / f"scene_{r['index']:06d}.pkl", r)
+                if done % 10 == 0 or done == len(pending):
+                    log.info(
+                        "sim_grasp/%s: %d of %d scenes generated (%.1f s)",
+                        gen.name, done, len(pending), time.perf_counter() - t0,
+                    )  # fmt: skip
+            if pool is not None:
+                pool.close()
+        finally:
+            if pool is not None:
+                pool.terminate()
+                pool.join()
+            if worker is not None:
+                worker.close()
+        self._generation = {"workers": workers, "scenes": len(pending)}
+        self._generation["wall_s"] = time.perf_counter() - t0
+
+    def _generate_examples(self, work: Path):
+        gen = self.builder_config.gen
+        work.mkdir(parents=True, exist_ok=True)
+        path = lambda i: work / f"scene_{i:06d}.pkl"  # noqa: E731
+        pending = [i for i in range(gen.num_scenes) if not path(i).is_file()]
+        self._generation = {"workers": 0, "scenes": 0, "wall_s": 0.0}
+        if pending:
+            self._run_pending(work, pending)
+        self.summary.notes["resumed_scenes"] = gen.num_scenes - len(pending)
+        self.summary.notes["generation"] = self._generation
+        self.summary.notes["objects"] = self._objects[0] or "pybullet-train"
+        for key in ("negatives_in_skipped_scenes", "scenes_without_object"):
+            self.summary.count(key, 0)
+        records = {"image_id": [], "object_id": [], "groups": [], "scene_index": []}
+        for i in range(gen.num_scenes):
+            r = pickle.loads(path(i).read_bytes())
+            ex, counts = r["example"], r["counts"]
+            for k, v in counts.items():
+                self.summary.count(k, v)
+            if not len(ex["object_name"]):
+                self.summary.count("scenes_without_object")
+                self.summary.skip(ex["image_id"], "no object on the table")
+                continue
+            if not len(ex["grasps"]):
+                self.summary.count("negatives_in_skipped_scenes", len(ex["negatives"]))
+                self.summary.skip(
+                    ex["image_id"], f"no successful grasp in {counts['trials']} trials"
+                )
+                continue
+            records["image_id"].append(ex["image_id"])
+            records["object_id"].append(int(ex["object_id"]))
+            records["groups"].append(int(ex["object_id"]))
+            records["scene_index"].append(i)
+            self.summary.written += 1
+            yield i, ex
+        self.info.metadata["object_names"] = [s.name for s in self._objects[1]]
+        self.info.metadata["pools"] = len(sg.pools(self._objects[1], gen))
+        self._finish(records)
