@@ -1,0 +1,200 @@
+"""Builds sim_grasp/smoke (3 scenes, a few physics trials each) and reads it back."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet", reason="sim_grasp needs the sim extra (pybullet)")
+
+import tensorflow_datasets as tfds  # noqa: E402
+
+from hmt_jax.data import build_summary, make_task, prepare  # noqa: E402
+from hmt_jax.data import sim_grasp as sg  # noqa: E402
+from hmt_jax.testing import REPO  # noqa: E402
+
+DUMMY = REPO / "data" / "sim_grasp" / "dummy_data"
+YCB = REPO.parent / "shared" / "data" / "ycb_objects"
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    data_dir = tmp_path_factory.mktemp("tfds")
+    builder = prepare("sim_grasp", data_dir, config="smoke", workers=1)
+    return builder, data_dir
+
+
+def test_reads_back_with_tfds_data_source(built):
+    builder, data_dir = built
+    src = tfds.data_source("sim_grasp/smoke", data_dir=str(data_dir), split="train")
+    summary = build_summary(builder)
+    assert len(src) == summary["written"] >= 2
+    ex = src[0]
+    assert ex["rgb"].shape == (480, 480, 3) and ex["rgb"].dtype == np.uint8
+    assert ex["depth"].shape == (480, 480) and ex["depth"].dtype == np.float32
+    assert ex["mask"].shape == (480, 480, 1) and ex["depth_valid"].dtype == np.bool_
+    assert ex["grasps"].shape[1:] == (4, 2) and len(ex["grasps"]) >= 1
+    assert ex["grasp_world"].shape == (len(ex["grasps"]), 5)
+    assert ex["negatives"].shape[1:] == (4, 2)
+    assert len(ex["negative_cause"]) == len(ex["negatives"])
+    names = [n.decode() for n in ex["object_name"]]
+    assert len(names) == len(ex["object_number"]) == ex["mask"].max()
+    assert all(n.startswith("random_") for n in names)
+    assert [int(n[7:]) for n in names] == list(ex["object_number"])
+    meta = builder.info.metadata
+    assert meta["image_id"][0] == ex["image_id"].decode() == "smoke_00000"
+    assert meta["groups"] == meta["object_id"] and len(meta["groups"]) == len(src)
+    assert meta["causes"] == ["no grasp", "collision", "empty close", "slip"]
+
+
+def test_records_equal_the_generator(built):
+    """Scene i is a pure function of (config, seed, index): regenerated, it is the record."""
+    builder, _ = built
+    src = builder.as_data_source("train")
+    i = builder.info.metadata["scene_index"][-1]
+    worker = sg.SceneWorker(sg.config_for("smoke"))
+    try:
+        ex = worker.generate(i)["example"]
+    finally:
+        worker.close()
+    rec = src[len(src) - 1]
+    for key in ("grasps", "negatives", "grasp_world", "negative_cause", "object_number"):
+        np.testing.assert_array_equal(rec[key], ex[key], err_msg=key)
+
+
+def test_positives_lie_across_an_object(built):
+    builder, _ = built
+    src = builder.as_data_source("train")
+    total = 0
+    for j in range(len(src)):
+        ex = src[j]
+        labels, owner = ex["mask"][..., 0], ex["grasp_object"]
+        pts = ex["grasps"].astype(np.float64)
+        h, w = labels.shape
+        assert (pts >= 0).all() and (pts[..., 0] <= h - 1).all() and (pts[..., 1] <= w - 1).all()
+        centre = np.round(pts.mean(axis=1)).astype(int)
+        assert (labels[centre[:, 0], centre[:, 1]] == owner + 1).all()
+        for a, b in ((1, 2), (3, 0)):  # the jaw edges' midpoints: off the grasped object
+            mid = np.round((pts[:, a] + pts[:, b]) / 2).astype(int)
+            assert (labels[mid[:, 0], mid[:, 1]] != owner + 1).all()
+        total += len(pts)
+    assert total >= 3
+
+
+def test_summary_counts_add_up(built):
+    builder, _ = built
+    s = build_summary(builder)
+    src = builder.as_data_source("train")
+    skips = sum(s[f"skipped_{r}"] for r in sg.SKIP_REASONS)
+    failures = sum(s[f"failed_{c}"] for c in ("collision", "empty close", "slip"))
+    assert s["candidates"] == s["trials"] + skips > 0
+    assert s["trials"] == s["successes"] + failures
+    stored_pos = sum(len(src[j]["grasps"]) for j in range(len(src)))
+    stored_neg = sum(len(src[j]["negatives"]) for j in range(len(src)))
+    assert s["successes"] == stored_pos
+    assert failures == stored_neg + s["negatives_in_skipped_scenes"]
+    assert s["written"] + s["skipped"] == sg.CONFIGS["smoke"].num_scenes
+    assert s["generation"]["scenes"] + s["resumed_scenes"] == sg.CONFIGS["smoke"].num_scenes
+
+
+def test_rebuild_resumes_from_the_work_files(built, tmp_path):
+    """Deleting the built dataset but not the work folder: nothing is simulated again."""
+    builder, data_dir = built
+    copy = tmp_path / "tfds"
+    shutil.copytree(data_dir / "downloads", copy / "downloads")
+    again = prepare("sim_grasp", copy, config="smoke", workers=1)
+    s = build_summary(again)
+    assert s["resumed_scenes"] == 3 and s["generation"]["scenes"] == 0
+    a, b = builder.as_data_source("train"), again.as_data_source("train")
+    np.testing.assert_array_equal(a[0]["grasps"], b[0]["grasps"])
+
+
+def test_make_task_reads_a_batch(built):
+    _, data_dir = built
+    task = make_task(
+        dataset="sim_grasp", dataset_config="smoke", data_dir=data_dir, batch_size=2,
+        val_fraction=0.34, image_size=224,
+    )  # fmt: skip
+    batch = next(iter(task.train_iterator(num_epochs=1, seed=0)))
+    assert batch["image"].shape == (2, 224, 224, 4) and batch["target"].shape == (2, 224, 224, 4)
+    assert batch["target"][..., 0].max() == 1.0  # some grasp pixels
+    val = next(iter(task.eval_batches()))
+    assert val["gt_points"].shape[2:] == (4, 2) and val["gt_count"].min() >= 1
+
+
+def test_train_objects_exclude_the_benchmark_test_set():
+    from hmt_jax.sim.scenes import PYBULLET_TEST_IDS, object_set
+
+    names = {s.name for s in sg.train_objects()}
+    assert len(names) == 900 and not names & {f"random_{i:03d}" for i in PYBULLET_TEST_IDS}
+    with pytest.raises(AssertionError, match="benchmark test objects"):
+        sg.check_no_test_objects(object_set("pybullet")[:3])
+
+
+def test_bad_manual_dir_is_an_error_naming_it(tmp_path):
+    missing = tmp_path / "no_such_objects"
+    with pytest.raises(FileNotFoundError, match=str(missing)):
+        prepare("sim_grasp", tmp_path / "tfds", manual_dir=missing, config="smoke", workers=1)
+    empty = tmp_path / "objects"
+    (empty / "mug").mkdir(parents=True)
+    (empty / "mug" / "readme.txt").write_text("no urdf here")
+    with pytest.raises(ValueError, match=f"{empty}.*model.urdf"):
+        prepare("sim_grasp", tmp_path / "tfds", manual_dir=empty, config="smoke", workers=1)
+
+
+def test_manual_dir_objects(tmp_path):
+    """dummy_data: two primitive-shape objects (no meshes) in the <name>/model.urdf layout."""
+    builder = prepare("sim_grasp", tmp_path, manual_dir=DUMMY, config="smoke-1", workers=1)
+    ex = builder.as_data_source("train")[0]
+    assert {n.decode() for n in ex["object_name"]} <= {"block", "cylinder"}
+    assert builder.info.metadata["object_names"] == ["block", "cylinder"]
+    assert build_summary(builder)["objects"] == str(DUMMY)
+
+
+@pytest.mark.skipif(not YCB.is_dir(), reason=f"{YCB} (the 12 YCB objects) is absent")
+def test_ycb_objects_in_place():
+    worker = sg.SceneWorker(sg.config_for("smoke"), YCB)
+    try:
+        state, frame, bodies, positions = worker.build(0)
+    finally:
+        worker.close()
+    assert bodies and all(worker.specs[i].name.startswith("Ycb") for i in positions)
+    assert len(np.unique(frame.seg)) >= 2
+
+
+def test_prefix_configs_are_the_first_scenes():
+    light8 = sg.config_for("light-8")
+    assert light8.num_scenes == 8 and light8.family == "light"
+    assert light8.seed_key() == sg.CONFIGS["light"].seed_key()
+    assert sg.CONFIGS["smoke"].seed_key() != sg.CONFIGS["light"].seed_key()
+    with pytest.raises(ValueError, match="sim_grasp config"):
+        sg.config_for("crowded")
+    # Object-wise groups: clutter pools are disjoint and cover the set.
+    specs = sg.train_objects()
+    pools = sg.pools(specs, sg.CONFIGS["light"])
+    flat = [i for p in pools for i in p]
+    assert len(pools) >= 2 and sorted(flat) == list(range(len(specs)))
+
+
+def test_beam_direct_runner_builds_the_same_records(built, tmp_path):
+    """TFDS's Beam path (the ``beam`` extra) on Beam's DirectRunner: same records, same
+    summary as the local workers."""
+    beam = pytest.importorskip("apache_beam", reason="the beam extra (apache-beam) is absent")
+    from hmt_jax.data import load_builder
+
+    local, _ = built
+    b = load_builder("sim_grasp", tmp_path, "smoke", workers=1)
+    b.download_and_prepare(
+        download_config=tfds.download.DownloadConfig(beam_runner=beam.runners.DirectRunner())
+    )
+    assert b.info.metadata["image_id"] == local.info.metadata["image_id"]
+    s, ref = build_summary(b), build_summary(local)
+    assert s["generation"] == {"runner": "beam"}
+    for key in ("written", "candidates", "trials", "successes", "failed_collision"):
+        assert s[key] == ref[key], key
+    a, r = b.as_data_source("train"), local.as_data_source("train")
+    for j in range(len(r)):
+        np.testing.assert_array_equal(a[j]["grasps"], r[j]["grasps"])
+        np.testing.assert_array_equal(a[j]["negatives"], r[j]["negatives"])
