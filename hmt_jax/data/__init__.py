@@ -1,7 +1,8 @@
 """Grasp datasets: TFDS builders by name, transforms, splits and grain input pipelines.
 
-Builders (``data/<name>/``): ``synthetic_grasp`` (procedural, no download), ``cornell``,
-``jacquard``, ``ocid_grasp`` (manual download). See docs/datasets.md.
+Builders (``data/<name>/``): ``synthetic_grasp`` (procedural, no download), ``sim_grasp``
+(physics-labelled benchmark scenes, no download), ``cornell``, ``jacquard``, ``ocid_grasp``
+(manual download). See docs/datasets.md.
 """
 
 from hmt_jax.data.builders import (
