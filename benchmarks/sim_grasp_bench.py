@@ -46,6 +46,13 @@ def _se(k: int, n: int) -> float | None:
 _W = None
 
 
+def _cpu() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + r.ru_utime + r.ru_stime
+
+
 def _init(cfg, objects_dir):
     global _W
     _W = sg.SceneWorker(cfg, objects_dir)
@@ -62,7 +69,7 @@ def speed(args) -> dict:
     rows, reference = [], None
     for w in (int(v) for v in args.workers.split(",")):
         load = os.getloadavg()[0]
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), _cpu()
         if w == 1:
             worker = sg.SceneWorker(cfg, args.objects_dir)
             out = []
@@ -76,7 +83,7 @@ def speed(args) -> dict:
             ctx = multiprocessing.get_context("spawn")
             with ctx.Pool(w, initializer=_init, initargs=(cfg, args.objects_dir)) as pool:
                 out = sorted(pool.imap_unordered(_gen, scenes))
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, _cpu() - cpu0
         outcome = [(i, c["trials"], c["successes"]) for i, c, _, _ in out]
         if reference is None:
             reference = outcome
@@ -94,6 +101,9 @@ def speed(args) -> dict:
             "wall_s": round(wall, 1),
             "trials_per_s": round(trials / wall, 2),
             "scenes_per_s": round(len(scenes) / wall, 3),
+            # CPU of this process and its reaped workers: what a quiet machine's cores take.
+            "cpu_s": round(cpu, 1),
+            "trials_per_cpu_s": round(trials / cpu, 2),
             "load_1min": round(load, 2),
         }
         row["jacquard_hours"] = round(args.jacquard_scenes / row["scenes_per_s"] / 3600, 1)
