@@ -27,6 +27,7 @@ import multiprocessing
 import os
 import pickle
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -78,13 +79,18 @@ def _save(work: Path, result: dict) -> None:
         "negatives": len(ex["negatives"]),
     }
     for suffix, data in (
-        ("pkl", pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL)),
+        # zlib level 1: a raw 480 x 480 depth map is 0.9 MB, compressed ~30 kB.
+        ("pkl", zlib.compress(pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL), 1)),
         ("json", json.dumps(side).encode()),
     ):
         path = _scene_path(work, i, suffix)
         tmp = path.with_suffix(".tmp")
         tmp.write_bytes(data)
         os.replace(tmp, path)
+
+
+def _load(work, index: int) -> dict:
+    return pickle.loads(zlib.decompress(_scene_path(work, index, "pkl").read_bytes()))
 
 
 def _kept(side: dict) -> bool:
@@ -99,7 +105,7 @@ def _beam_scene(index: int, cfg: sg.GenConfig, objects_dir: str | None, work: st
         if _WORKER is None or _WORKER.cfg != cfg:
             _init_worker(cfg, objects_dir)
         _save(Path(work), _WORKER.generate(index))
-    result = pickle.loads(_scene_path(work, index, "pkl").read_bytes())
+    result = _load(work, index)
     side = json.loads(_scene_path(work, index, "json").read_text())
     return [(index, result["example"])] if _kept(side) else []
 
@@ -257,7 +263,7 @@ class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
         for i in range(gen.num_scenes):
             side = json.loads(_scene_path(work, i, "json").read_text())
             if _kept(side):
-                yield i, pickle.loads(_scene_path(work, i, "pkl").read_bytes())["example"]
+                yield i, _load(work, i)["example"]
         self._summarise(work)
 
     def _summarise(self, work: Path) -> None:

@@ -122,6 +122,13 @@ def test_make_task_reads_a_batch(built):
     assert batch["target"][..., 0].max() == 1.0  # some grasp pixels
     val = next(iter(task.eval_batches()))
     assert val["gt_points"].shape[2:] == (4, 2) and val["gt_count"].min() >= 1
+    # Object-wise: the groups (object pools here) of the two sides are disjoint.
+    task = make_task(
+        dataset="sim_grasp", dataset_config="smoke", data_dir=data_dir, split="object",
+        val_fraction=0.34,
+    )  # fmt: skip
+    groups = np.asarray(task.records["groups"])
+    assert not set(groups[task.train_indices]) & set(groups[task.val_indices])
 
 
 def test_train_objects_exclude_the_benchmark_test_set():
