@@ -76,15 +76,16 @@ def parse_command(argv=None) -> tuple[Config, str, dict]:
     p.add_argument(
         "--loss",
         choices=LOSS_WEIGHTINGS,
-        help="mean: plain mean smooth L1 (paper); positive: plus the angle/width mean over grasp "
-        "pixels",
+        help="mean: plain mean smooth L1 (the paper protocols'); positive: plus the angle/width "
+        "mean over grasp pixels (synthetic_grasp's default)",
     )
     p.add_argument(
         "--zoom",
         type=float,
         nargs=2,
         metavar=("LO", "HI"),
-        help="training zoom range (1 1: none, the evaluation's scale); default: the protocol's",
+        help="training zoom range (1 1: none, the evaluation's scale; synthetic_grasp's "
+        "default); the paper protocols': their loaders' 0.5 1",
     )
     p.add_argument(
         "--train-scenes",

@@ -25,36 +25,33 @@ import dataclasses
 import math
 from typing import Any
 
-# The paper's protocols (Sec. IV-A): optimiser, batch, epochs, split.
+_EMBEDDED = dict(
+    lr=1e-3,
+    lr_schedule="cosine",
+    batch_size=8,
+    epochs=6,
+    max_steps_per_epoch=50,
+    loss="positive",
+    zoom=(1.0, 1.0),
+    folds=1,
+    val_fraction=0.1,
+)
+# The paper's protocols (Sec. IV-A): optimiser, batch, epochs, split; then the embedded sets'.
 DATASET_DEFAULTS: dict[str, dict[str, Any]] = {
     "cornell": dict(lr=2e-4, batch_size=8, epochs=100, folds=5, split="image"),
     "jacquard": dict(lr=1e-3, batch_size=8, epochs=200, folds=1, val_fraction=0.1, split="image"),
     "ocid_grasp": dict(lr=1e-3, batch_size=8, epochs=80, folds=5, split="image"),
-    # Ours: sized so that `python train.py` (small preset) on a 2-core CPU finishes within 15
-    # minutes: 6 rounds of 50 steps of 8 images (2400 images, 1.3 passes over the 1800
-    # training scenes), each round ended by a validation pass, with a cosine decay because
-    # the constant rate plateaued (docs/results.md). --max-steps-per-epoch 0: full epochs.
-    "synthetic_grasp": dict(
-        lr=1e-3,
-        lr_schedule="cosine",
-        batch_size=8,
-        epochs=6,
-        max_steps_per_epoch=50,
-        folds=1,
-        val_fraction=0.1,
-    ),
-    # Physics-labelled benchmark scenes (data/sim_grasp): the synthetic set's budget, so the
+    # Ours: sized so that `python train.py` (small preset) on a 2-core CPU stays near 15
+    # minutes: 6 rounds of 50 steps of 8 images, each ended by a validation pass, warm-up and
+    # cosine decay. The loss adds the positive-pixel means of the angle and width maps and
+    # training stays at the evaluation's scale (no zoom): 36.5% -> 48.5% after the same
+    # steps, because the plain mean left the angle unlearnt and the zoom biased the openings
+    # (docs/results.md, "Training levers"). --max-steps-per-epoch 0: full epochs.
+    "synthetic_grasp": _EMBEDDED,
+    # Physics-labelled benchmark scenes (data/sim_grasp): the synthetic set's settings, so the
     # two train alike; --split object keeps each object (isolated) or object pool (clutter)
     # on one side.
-    "sim_grasp": dict(
-        lr=1e-3,
-        lr_schedule="cosine",
-        batch_size=8,
-        epochs=6,
-        max_steps_per_epoch=50,
-        folds=1,
-        val_fraction=0.1,
-    ),
+    "sim_grasp": _EMBEDDED,
 }
 
 # The HMT presets' input sizes (hmt_jax.models.hmt.HMTConfig.preset); baselines take any.

@@ -75,6 +75,18 @@ def _rect(row, col, angle, length, width):
     return grasp_to_points(np.array([row, col], float), angle, length, width)
 
 
+def test_the_embedded_default_uses_the_levers_and_the_paper_protocols_do_not():
+    from hmt_jax.data.transforms import PROTOCOLS
+
+    synthetic = Config.for_dataset("synthetic_grasp")
+    assert synthetic.loss == "positive" and synthetic.zoom == (1.0, 1.0)
+    for name in ("cornell", "jacquard", "ocid_grasp"):
+        paper = Config.for_dataset(name)
+        # GR-ConvNet's loss and its loaders' zoom: the protocol's own range is used.
+        assert paper.loss == "mean" and paper.zoom is None
+        assert PROTOCOLS[name].zoom == (0.5, 1.0)
+
+
 def test_failure_causes_by_counterfactual_edits():
     gt = np.stack([_rect(50, 50, 0.0, 40, 20)])  # (1, 4, 2)
     det = np.array([50.0, 50.0, 0.0, 40.0, 20.0])
