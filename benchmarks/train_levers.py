@@ -41,6 +41,7 @@ BASE = dict(
     zoom=None,
 )
 _P = dict(loss="positive", zoom=(1.0, 1.0))  # the two changes of the first diagnosis
+_B4 = dict(**_P, batch_size=4, max_steps_per_epoch=100)  # the same images in twice the steps
 LEVERS: dict[str, dict] = {
     "reference": {},
     "positive": dict(loss="positive"),
@@ -48,9 +49,9 @@ LEVERS: dict[str, dict] = {
     "positive_nozoom": _P,
     "reference_12r": dict(epochs=12),
     "positive_12r": dict(loss="positive", epochs=12),
-    "positive_nozoom_b4": dict(**_P, batch_size=4, max_steps_per_epoch=100),
-    "positive_nozoom_ggcnn2": dict(**_P, model="ggcnn2"),
-    "positive_nozoom_grconvnet": dict(**_P, model="grconvnet"),
+    "positive_nozoom_b4": _B4,  # the embedded default since these measurements
+    "positive_nozoom_b4_ggcnn2": dict(**_B4, model="ggcnn2"),
+    "positive_nozoom_b4_grconvnet": dict(**_B4, model="grconvnet"),
     "positive_nozoom_12r": dict(**_P, epochs=12),
     "positive_zoom75_12r": dict(loss="positive", zoom=(0.75, 1.0), epochs=12),
     "positive_nozoom_12r_lr2e-3": dict(**_P, epochs=12, lr=2e-3),

@@ -28,9 +28,9 @@ from typing import Any
 _EMBEDDED = dict(
     lr=1e-3,
     lr_schedule="cosine",
-    batch_size=8,
+    batch_size=4,
     epochs=6,
-    max_steps_per_epoch=50,
+    max_steps_per_epoch=100,
     loss="positive",
     zoom=(1.0, 1.0),
     folds=1,
@@ -42,11 +42,12 @@ DATASET_DEFAULTS: dict[str, dict[str, Any]] = {
     "jacquard": dict(lr=1e-3, batch_size=8, epochs=200, folds=1, val_fraction=0.1, split="image"),
     "ocid_grasp": dict(lr=1e-3, batch_size=8, epochs=80, folds=5, split="image"),
     # Ours: sized so that `python train.py` (small preset) on a 2-core CPU stays near 15
-    # minutes: 6 rounds of 50 steps of 8 images, each ended by a validation pass, warm-up and
-    # cosine decay. The loss adds the positive-pixel means of the angle and width maps and
-    # training stays at the evaluation's scale (no zoom): 36.5% -> 48.5% after the same
-    # steps, because the plain mean left the angle unlearnt and the zoom biased the openings
-    # (docs/results.md, "Training levers"). --max-steps-per-epoch 0: full epochs.
+    # minutes: 6 rounds of 100 steps of 4 images (2400 images), each ended by a validation
+    # pass, warm-up and cosine decay. Against GR-ConvNet's recipe (plain mean loss, zoom
+    # augmentation, here with batch 8): the positive-pixel means of the angle and width maps
+    # (the plain mean left the angle unlearnt), no zoom (it biased the openings) and twice
+    # the steps of half the batch, 36.5% -> 65.0% on the same images (docs/results.md,
+    # "Training levers"). --max-steps-per-epoch 0: full epochs.
     "synthetic_grasp": _EMBEDDED,
     # Physics-labelled benchmark scenes (data/sim_grasp): the synthetic set's settings, so the
     # two train alike; --split object keeps each object (isolated) or object pool (clutter)
