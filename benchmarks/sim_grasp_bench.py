@@ -1,8 +1,8 @@
 """sim_grasp generation: trials per second with 1 and 2 workers, and label quality.
 
     python benchmarks/sim_grasp_bench.py speed --config isolated --scenes 8 --workers 1,2
-    python benchmarks/sim_grasp_bench.py quality --data-dir /tmp/simq --config isolated-24 \\
-        --samples 40 --seeds 1
+    python benchmarks/sim_grasp_bench.py quality --data-dir runs/sim_grasp_quality \\
+        --config isolated-24 --samples 40 --seeds 1
 
 ``speed`` generates scenes ``--start``.. of a config with ``hmt_jax.data.sim_grasp``
 (the builder's own per-scene function) in 1, then 2, spawned worker processes, and
@@ -216,7 +216,7 @@ def main(argv=None) -> int:
     p.add_argument("--start", type=int, default=0, help="speed: first scene")
     p.add_argument("--workers", default="1,2", help="speed: comma list of worker counts")
     p.add_argument("--jacquard-scenes", type=int, default=50_000)
-    p.add_argument("--data-dir", default="/tmp/sim_grasp_quality", help="quality: TFDS dir")
+    p.add_argument("--data-dir", default="runs/sim_grasp_quality", help="quality: TFDS dir")
     p.add_argument("--build-workers", type=int, default=2)
     p.add_argument("--samples", type=int, default=40, help="quality: positives and negatives")
     p.add_argument("--seeds", type=int, default=1, help="quality: jittered re-tries per grasp")

@@ -46,7 +46,7 @@ DATASET_DEFAULTS: dict[str, dict[str, Any]] = {
     # pass, warm-up and cosine decay. Against GR-ConvNet's recipe (plain mean loss, zoom
     # augmentation, here with batch 8): the positive-pixel means of the angle and width maps
     # (the plain mean left the angle unlearnt), no zoom (it biased the openings) and twice
-    # the steps of half the batch, 36.5% -> 65.0% on the same images (docs/results.md,
+    # the steps of half the batch, on the same images (measured gains: docs/results.md,
     # "Training levers"). --max-steps-per-epoch 0: full epochs.
     "synthetic_grasp": _EMBEDDED,
     # Physics-labelled benchmark scenes (data/sim_grasp): the synthetic set's settings, so the

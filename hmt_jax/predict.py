@@ -196,13 +196,14 @@ class GraspPredictor:
         return cls._from_model(net, config, num_grasps, model=model, weights=str(path))
 
     @classmethod
-    def _from_model(cls, model, config, num_grasps: int, **extra_meta) -> GraspPredictor:
-        """A predictor calling ``model`` jitted in-process (``config``: its ``Config``)."""
+    def _from_model(cls, net, config, num_grasps: int, **extra_meta) -> GraspPredictor:
+        """A predictor calling the network ``net`` jitted in-process (``config``: its
+        ``Config``)."""
         import jax
 
         from hmt_jax.inference import inference_fn, normalisation_info
 
-        fn = jax.jit(inference_fn(model, num_grasps, width_scale=config.width_scale))
+        fn = jax.jit(inference_fn(net, num_grasps, width_scale=config.width_scale))
         meta = {
             "image_size": config.image_size,
             "in_channels": config.in_channels,

@@ -278,7 +278,8 @@ def test_changed_settings_are_refused_naming_the_fields(tmp_path):
         train_and_evaluate(new, workdir)
     assert "epochs: 2 there, 3 here; lr: 0.001 there, 0.0005 here" in str(e.value)
     assert "--allow-changed-config" in str(e.value)
-    assert json.loads((workdir / "config.json").read_text()) == stored  # untouched
+    # untouched (compared as JSON: the stored zoom pair reads back as a list)
+    assert json.loads((workdir / "config.json").read_text()) == json.loads(json.dumps(stored))
     assert check_resumable(workdir, new, allow_changed=True) == [
         "epochs: 2 there, 3 here",
         "lr: 0.001 there, 0.0005 here",
