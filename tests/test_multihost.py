@@ -17,13 +17,15 @@ import pytest
 
 from hmt_jax.testing import REPO, two_cpu_devices_env
 
+# GG-CNN2 (BatchNorm, 64 px): what is tested is the data parallelism, and its train step
+# compiles in seconds where the tiny HMT's takes ~40 s in each of the three processes.
 ARGS = [
     "--dataset-config",
     "smoke",
+    "--model",
+    "ggcnn2",
     "--preset",
     "tiny",
-    "--scan-impl",
-    "fused",
     "--batch-size",
     "4",
     "--epochs",
