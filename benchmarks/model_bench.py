@@ -7,6 +7,7 @@ Usage::
     python benchmarks/model_bench.py --presets paper --impls fused native --skip-train
     python benchmarks/model_bench.py --json benchmarks/results/model_bench_small.json
     python benchmarks/model_bench.py --side-by-side [compare_bench.py options]   # all models
+    python benchmarks/model_bench.py --breakdown  # small, auto scan: the step without each branch
 
 Every figure is the median of ``--repeats`` timed calls after one warm-up call (which also
 compiles; its time is reported separately as "compile"), each ended by block_until_ready.
@@ -15,6 +16,13 @@ Adam (lr 1e-3), grasp_loss, a batch of 8, parameters and optimiser state updated
 (donated), so it is the step a training loop runs. Inputs are random: the cost does not depend
 on the values. Compare figures as ratios within one run; the machine (CPU model from
 /proc/cpuinfo, JAX backend and device) is printed and stored with the results.
+
+``--breakdown`` times the same forward and train step for the preset as it is and with one
+part changed at a time (no Mamba fusion, no Swin branch, no CNN branch, no skips, d_state 4):
+the difference from the full model is what that part costs in a step, the question behind
+the default training's budget (docs/benchmarks.md, "Where a train step goes"). Removing a
+branch also narrows the fusion blocks' input, so the differences overlap and do not add up to
+the step exactly.
 
 ``--side-by-side`` runs benchmarks/compare_bench.py's table instead (HMT presets, GR-ConvNet
 and GG-CNN2 in JAX, GR-ConvNet in PyTorch when installed, batch 1 and 8); every argument after
@@ -51,9 +59,12 @@ def bench_one(
     train_batch: int,
     train_repeats: int,
     train: bool = True,
+    overrides: dict | None = None,
 ) -> dict:
-    """Forward latency at batch 1 and (``train``) the train step at ``train_batch``."""
-    config = HMTConfig.preset(preset, in_channels=in_channels, scan_impl=impl)
+    """Forward latency at batch 1 and (``train``) the train step at ``train_batch``.
+
+    ``overrides``: HMTConfig fields set over the preset's (``--breakdown``'s variants)."""
+    config = HMTConfig.preset(preset, in_channels=in_channels, scan_impl=impl, **(overrides or {}))
     model = HMT(config, rngs=nnx.Rngs(0))
     result = {
         "preset": preset,
@@ -61,6 +72,7 @@ def bench_one(
         "params": count_params(model),
         "image_size": config.image_size,
         "in_channels": in_channels,
+        "overrides": dict(overrides or {}),
     }
 
     key = jax.random.key(0)
@@ -92,6 +104,35 @@ def bench_one(
         train_batch=train_batch,
     )
     return result
+
+
+# --breakdown's variants: a name and the HMTConfig fields it changes.
+BREAKDOWN = {
+    "full": {},
+    "no Mamba": dict(use_mamba=False),
+    "no Swin": dict(use_transformer=False),
+    "no CNN": dict(use_cnn=False),
+    "no skips": dict(use_skips=False),
+    "d_state 4": dict(d_state=4),
+}
+
+
+def _breakdown_table(results: list[dict], batch: int) -> list[str]:
+    """Markdown rows: each variant's step and forward, and their saving against the full model."""
+    full = results[0]
+    lines = [
+        f"| variant | params | forward b1 (ms) | train step b{batch} (ms) | step saved (ms) "
+        "| share of the full step |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for name, r in zip(BREAKDOWN, results, strict=True):
+        saved = full["train_step_ms"] - r["train_step_ms"]
+        share = "-" if name == "full" else f"{saved / full['train_step_ms']:.0%}"
+        lines.append(
+            f"| {name} | {r['params'] / 1e6:.2f} M | {r['forward_ms']:.1f} | "
+            f"{r['train_step_ms']:.0f} | {'-' if name == 'full' else f'{saved:.0f}'} | {share} |"
+        )
+    return lines
 
 
 def _row(r: dict, batch: int) -> str:
@@ -134,6 +175,12 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--quick", action="store_true", help="small preset, the auto scan, fewer repeats"
     )
+    parser.add_argument(
+        "--breakdown",
+        action="store_true",
+        help="one preset and scan impl (default small, auto): the full model and one part "
+        "removed or changed at a time",
+    )
     parser.add_argument("--json", type=Path, default=None, help="write results here")
     parser.add_argument(
         "--side-by-side",
@@ -149,7 +196,9 @@ def main(argv=None) -> int:
 
     presets = args.presets or ["small"]
     default = ["reference", "fused", "associative"] + (["native"] if native_available() else [])
-    impls = args.impls or ([auto_impl()] if args.quick else default)
+    impls = args.impls or ([auto_impl()] if args.quick or args.breakdown else default)
+    if args.breakdown and (len(presets) > 1 or len(impls) > 1 or args.skip_train):
+        parser.error("--breakdown times one preset and one scan impl, with the train step")
     unknown = [i for i in impls if i not in IMPLS and i != "auto"]
     if unknown:
         parser.error(f"unknown --impls {unknown}; available: {sorted(IMPLS)} or auto")
@@ -165,8 +214,9 @@ def main(argv=None) -> int:
     }
     print(f"machine: {machine}")
     results = []
-    runs = [(p, i) for p in presets for i in impls]
-    for preset, impl in tqdm(runs, desc="model_bench", unit="config"):
+    variants = BREAKDOWN.items() if args.breakdown else [(None, {})]
+    runs = [(p, i, name, o) for p in presets for i in impls for name, o in variants]
+    for preset, impl, name, overrides in tqdm(runs, desc="model_bench", unit="config"):
         r = bench_one(
             preset,
             impl,
@@ -175,18 +225,19 @@ def main(argv=None) -> int:
             train_batch=args.train_batch,
             train_repeats=train_repeats,
             train=not args.skip_train,
+            overrides=overrides,
         )
+        if name is not None:
+            r["variant"] = name
         results.append(r)
-        tqdm.write(_row(r, args.train_batch))
+        tqdm.write((f"{name}: " if name else "") + _row(r, args.train_batch))
 
     print()
-    print(
-        f"| preset | scan impl | params | forward b1 (ms) | train step b{args.train_batch} (ms) "
-        f"| train img/s | compile fwd / train (s) |"
-    )
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
-    for r in results:
-        print(_row(r, args.train_batch))
+    if args.breakdown:
+        print(f"{presets[0]} preset, {impls[0]} scan")
+        print("\n".join(_breakdown_table(results, args.train_batch)))
+    else:
+        _print_table(results, args.train_batch)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(
@@ -194,6 +245,16 @@ def main(argv=None) -> int:
         )
         print(f"wrote {args.json}")
     return 0
+
+
+def _print_table(results: list[dict], batch: int) -> None:
+    print(
+        f"| preset | scan impl | params | forward b1 (ms) | train step b{batch} (ms) "
+        f"| train img/s | compile fwd / train (s) |"
+    )
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
+    for r in results:
+        print(_row(r, batch))
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ import os
 import statistics
 from pathlib import Path
 
-from hmt_jax.sim.runner import SimConfig, run
+from hmt_jax.sim.runner import run, sim_config_from_args
 from hmt_jax.tools.machine import cpu_model
 
 HERE = Path(__file__).resolve().parent
@@ -38,15 +38,7 @@ def main(argv=None) -> int:
     p.add_argument("--workers", default="1,2", help="comma list of worker counts")
     p.add_argument("--out", default=str(HERE / "results" / "sim_bench.json"))
     args = p.parse_args(argv)
-    config = SimConfig(
-        scenario=args.scenario,
-        objects=args.objects,
-        objects_dir=args.objects_dir,
-        policy=args.policy,
-        scenes=args.scenes,
-        trials=args.trials,
-        seed=args.seed,
-    )
+    config = sim_config_from_args(args)
     rows, reference = [], None
     for w in (int(v) for v in args.workers.split(",")):
         load = os.getloadavg()[0]

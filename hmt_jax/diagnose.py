@@ -150,8 +150,7 @@ def diagnose_split(fwd, task, *, figures: int = 0, out_dir: Path | None = None, 
     """Scores ``task``'s validation split with ``fwd`` (image batch -> (B, H, W, 4)) and
     classifies every result; -> (summary dict, figure paths)."""
     from hmt_jax.evaluation import maps_from_prediction, score_predictions
-    from hmt_jax.figures import grasp_figure, save_png
-    from hmt_jax.grasp.match import detection_points
+    from hmt_jax.figures import batch_grasp_figure, save_png
     from hmt_jax.grasp.targets import training_targets
 
     causes = dict.fromkeys(CAUSES, 0)
@@ -185,16 +184,7 @@ def diagnose_split(fwd, task, *, figures: int = 0, out_dir: Path | None = None, 
             near_miss += (not success[i]) and 0.2 < max_iou[i, 0] <= 0.25
             count += 1
             if cause != "success" and out_dir is not None and len(paths) < figures:
-                pts = detection_points(d[None]) if not np.isnan(d[0]) else np.zeros((0, 4, 2))
-                top = grasp_figure(
-                    batch["rgb"][i],
-                    q[i],
-                    angle[i],
-                    width[i],
-                    pts,
-                    gt,
-                    title=f"#{int(batch['index'][i])} {cause}",
-                )
+                top = batch_grasp_figure(batch, i, q[i], angle[i], width[i], d, note=cause)
                 panel = np.concatenate([top, _target_figure(batch["rgb"][i], target)], axis=0)
                 path = out_dir / f"failures_{name}_{len(paths):03d}.png"
                 paths.append(str(save_png(path, panel)))

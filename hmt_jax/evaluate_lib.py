@@ -28,9 +28,8 @@ from hmt_jax.evaluation import (
     maps_from_prediction,
     protocol_summary,
 )
-from hmt_jax.figures import grasp_figure, save_png
+from hmt_jax.figures import batch_grasp_figure, save_png
 from hmt_jax.files import atomic_write_text
-from hmt_jax.grasp.geometry import grasp_to_points
 
 
 def measure_latency(model, config: Config, repeats: int = 20, warmup: int = 3) -> dict:
@@ -64,22 +63,7 @@ def _figures(model, config, data, n: int, out_dir: Path) -> list[str]:
         for i in np.flatnonzero(batch["valid"]):
             if len(paths) >= n:
                 return paths
-            d = det[i][~np.isnan(det[i, :, 0])]
-            pts = (
-                grasp_to_points(d[:, :2], d[:, 2], d[:, 3], d[:, 4])
-                if len(d)
-                else np.zeros((0, 4, 2))
-            )
-            gt = batch["gt_points"][i][: int(batch["gt_count"][i])]
-            fig = grasp_figure(
-                batch["rgb"][i],
-                q[i],
-                angle[i],
-                width[i],
-                pts,
-                gt,
-                title=f"#{int(batch['index'][i])}",
-            )
+            fig = batch_grasp_figure(batch, i, q[i], angle[i], width[i], det[i])
             paths.append(str(save_png(out_dir / f"grasp_{len(paths):03d}.png", fig)))
     return paths
 

@@ -67,6 +67,21 @@ def grasp_figure(rgb, q, angle, width, pred_points, gt_points=None, title: str =
     return np.concatenate(out, axis=1)
 
 
+def batch_grasp_figure(batch, i: int, q, angle, width, det, note: str = "") -> np.ndarray:
+    """:func:`grasp_figure` of row ``i`` of an evaluation batch (``rgb``, ``gt_points``,
+    ``gt_count``, ``index``), with that row's maps q, angle, width (H, W) and detections
+    det (k, 5) ``[row, col, angle, length, width]`` (NaN rows: none). Titled ``#<index>``
+    and ``note``."""
+    from hmt_jax.grasp.match import detection_points
+
+    det = np.asarray(det, np.float64).reshape(-1, 5)
+    det = det[~np.isnan(det[:, 0])]
+    pts = detection_points(det) if len(det) else np.zeros((0, 4, 2))
+    gt = batch["gt_points"][i][: int(batch["gt_count"][i])]
+    title = f"#{int(batch['index'][i])}" + (f" {note}" if note else "")
+    return grasp_figure(batch["rgb"][i], q, angle, width, pts, gt, title=title)
+
+
 def save_png(path: str | Path, rgb_image: np.ndarray) -> Path:
     path = Path(path)
     ok, png = cv2.imencode(".png", cv2.cvtColor(rgb_image, cv2.COLOR_RGB2BGR))

@@ -362,3 +362,23 @@ def test_analytic_width_on_a_drawn_mask():
     # The opening runs across the bar: perpendicular to its long side.
     long_side = math.radians(30.0)  # cv2's -30 degrees in image rows-down = +30 anti-clockwise
     assert abs(math.cos(angle - long_side)) < 0.1
+
+
+def test_each_command_line_makes_its_sim_config_from_the_flags_it_has():
+    from hmt_jax.sim import table
+
+    sim_args = runner.parse_args(
+        ["--scenario", "light", "--trials", "3", "--num-objects", "4", "--camera-height", "0.9"]
+    )
+    cfg = runner.sim_config_from_args(sim_args)
+    assert (cfg.scenario, cfg.trials, cfg.num_objects) == ("light", 3, 4)
+    assert cfg.camera.height_m == 0.9
+
+    # the table's parser has no --num-objects or camera flags: those keep SimConfig's defaults
+    t_args = table.parse_args(["--trials", "5", "--depth-noise", "--max-failures", "2"])
+    cfg = runner.sim_config_from_args(t_args, scenario="moderate", policy="random")
+    assert (cfg.scenario, cfg.policy, cfg.trials, cfg.max_failures) == ("moderate", "random", 5, 2)
+    assert cfg.depth_noise and cfg.camera.noise
+    assert cfg.num_objects is None and cfg.camera.height_m == runner.CameraConfig().height_m
+    with pytest.raises(ValueError, match="--trials 0"):
+        runner.sim_config_from_args(t_args, trials=0)

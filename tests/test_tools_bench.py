@@ -154,3 +154,46 @@ def test_load_script(tmp_path, monkeypatch):
     assert bench.load_script(script) is mod  # imported once
     with pytest.raises(FileNotFoundError, match="no Python file at .*missing.py"):
         bench.load_script(tmp_path / "missing.py")
+
+
+def _model_bench():
+    from pathlib import Path
+
+    return bench.load_script(Path(__file__).parents[1] / "benchmarks" / "model_bench.py")
+
+
+def test_model_bench_breakdown_variant_and_table():
+    from flax import nnx
+
+    from hmt_jax.models import HMT, HMTConfig
+    from hmt_jax.models.summary import count_params
+
+    mb = _model_bench()
+    r = mb.bench_one(
+        "tiny",
+        "reference",
+        in_channels=1,
+        repeats=1,
+        train_batch=1,
+        train_repeats=1,
+        train=False,
+        overrides=mb.BREAKDOWN["no Mamba"],
+    )
+    full = count_params(HMT(HMTConfig.preset("tiny", in_channels=1), rngs=nnx.Rngs(0)))
+    assert r["overrides"] == {"use_mamba": False} and r["params"] < full
+    assert r["forward_ms"] > 0
+
+    # the table reads each variant's saving off the full model's step, in BREAKDOWN's order
+    steps = [1000.0, 400.0, 900.0, 950.0, 990.0, 700.0]
+    fake = [{"params": 1e6, "forward_ms": 1.0, "train_step_ms": t} for t in steps]
+    rows = mb._breakdown_table(fake, 8)
+    assert rows[2].startswith("| full |") and rows[2].endswith("| - | - |")
+    assert rows[3] == "| no Mamba | 1.00 M | 1.0 | 400 | 600 | 60% |"
+    assert rows[-1].startswith("| d_state 4 |") and rows[-1].endswith("| 300 | 30% |")
+
+
+def test_model_bench_breakdown_refuses_several_presets(capsys):
+    with pytest.raises(SystemExit) as e:
+        _model_bench().main(["--breakdown", "--presets", "small", "tiny"])
+    assert e.value.code == 2
+    assert "--breakdown times one preset" in capsys.readouterr().err

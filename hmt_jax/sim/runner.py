@@ -77,6 +77,19 @@ class SimConfig:
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
 
+def sim_config_from_args(args, **fields) -> SimConfig:
+    """A SimConfig from parsed command-line flags named as its fields, then ``fields``.
+
+    Each tool (``python -m hmt_jax.sim``, ``python -m hmt_jax.experiments sim``,
+    benchmarks/sim_bench.py) exposes the flags it needs; those it lacks keep SimConfig's
+    defaults. ``--camera-height`` / ``--camera-crop``, where present, make the camera."""
+    names = {f.name for f in dataclasses.fields(SimConfig)} - {"camera", "gripper"}
+    values = {name: getattr(args, name) for name in names if hasattr(args, name)}
+    if hasattr(args, "camera_height"):
+        values["camera"] = CameraConfig(height_m=args.camera_height, crop_m=args.camera_crop)
+    return SimConfig(**{**values, **fields})
+
+
 # --------------------------------------------------------------------------- one process
 
 
@@ -554,19 +567,7 @@ def main(argv=None) -> int:
     for name in ("workers", "figures", "gif"):
         if getattr(args, name) < (1 if name == "workers" else 0):
             raise ValueError(f"--{name} {getattr(args, name)}: out of range")
-    config = SimConfig(
-        scenario=args.scenario,
-        objects=args.objects,
-        objects_dir=args.objects_dir,
-        policy=args.policy,
-        trials=args.trials,
-        scenes=args.scenes,
-        num_objects=args.num_objects,
-        seed=args.seed,
-        max_failures=args.max_failures,
-        depth_noise=args.depth_noise,
-        camera=CameraConfig(height_m=args.camera_height, crop_m=args.camera_crop),
-    )
+    config = sim_config_from_args(args)
     if (args.figures or args.gif) and not args.out:
         raise ValueError("--figures / --gif need --out DIR")
     res = run(

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from hmt_jax.sim.runner import SimConfig, binomial_se, run
+from hmt_jax.sim.runner import SimConfig, binomial_se, run, sim_config_from_args
 from hmt_jax.sim.scenes import SCENARIOS
 
 
@@ -171,17 +171,7 @@ def main(argv=None) -> int:
     objects_name = Path(args.objects_dir).name if args.objects_dir else args.objects
     workdir = Path(args.workdir or f"runs/experiments/sim-{objects_name}")
     configs = {
-        (pol, sc): SimConfig(
-            scenario=sc,
-            objects=args.objects,
-            objects_dir=args.objects_dir,
-            policy=pol,
-            trials=args.trials,
-            scenes=args.scenes,
-            seed=args.seed,
-            max_failures=args.max_failures,
-            depth_noise=args.depth_noise,
-        )
+        (pol, sc): sim_config_from_args(args, scenario=sc, policy=pol)
         for pol in policies
         for sc in scenarios
     }
