@@ -78,6 +78,19 @@ def _fold_checkpoints(path: Path) -> list[tuple[int | None, Path]]:
     return [(None, path)]
 
 
+def config_for_evaluation(saved: Config, overrides: dict) -> Config:
+    """A run's stored config with the command line's ``overrides`` (None values dropped).
+
+    Another ``dataset`` drops the run's ``dataset_config`` and ``manual_dir`` unless they are
+    given too: they name a config and files of the dataset it trained on (a ``sim_grasp``
+    run's ``isolated-1000`` is no ``synthetic_grasp`` config)."""
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    if overrides.get("dataset", saved.dataset) != saved.dataset:
+        overrides.setdefault("dataset_config", None)
+        overrides.setdefault("manual_dir", None)
+    return saved.replace(**overrides)
+
+
 def evaluate(
     path: str | Path,
     *,
@@ -91,12 +104,11 @@ def evaluate(
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such run folder or checkpoint")
-    overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
     out_dir = Path(out_dir) if out_dir else (path if path.is_dir() else path.parent) / "eval"
     per_fold, latency, fig_paths = [], None, []
     for fold, ckpt in _fold_checkpoints(path):
         model, saved = load_model(ckpt)
-        config = saved.replace(**overrides)
+        config = config_for_evaluation(saved, overrides or {})
         if fold is not None:
             config = config.replace(fold=fold)
         data = make_task(config, workdir=path if path.is_dir() else path.parent)

@@ -342,3 +342,24 @@ def test_positive_loss_run_writes_its_curve_and_a_diagnosis(data_dir, tmp_path):
     assert (workdir / "diagnosis" / "loss_terms.png").exists()
     fails = d["val"]["count"] - d["val"]["causes"]["success"]
     assert len(d["figures"]) == min(2, fails)
+
+
+def test_evaluating_on_another_dataset_drops_the_runs_dataset_config():
+    from hmt_jax.evaluate_lib import config_for_evaluation
+
+    saved = Config.for_dataset("sim_grasp", dataset_config="isolated-1000", preset="tiny")
+    other = config_for_evaluation(saved, {"dataset": "synthetic_grasp", "split": None})
+    assert (other.dataset, other.dataset_config, other.split) == (
+        "synthetic_grasp",
+        None,
+        saved.split,
+    )
+    # given with it, or the same dataset: the config is the command line's or the run's
+    assert (
+        config_for_evaluation(
+            saved, {"dataset": "synthetic_grasp", "dataset_config": "moderate"}
+        ).dataset_config
+        == "moderate"
+    )
+    same = config_for_evaluation(saved, {"dataset": "sim_grasp", "dataset_config": None})
+    assert same.dataset_config == "isolated-1000"
