@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import platform
 import subprocess
 import sys
 from pathlib import Path
@@ -295,7 +296,21 @@ def test_native_unwritable_cache_is_a_build_error(tmp_path):
 
 
 @needs_cxx
-def test_native_portable_path(tmp_path):
+@pytest.mark.parametrize(
+    "flags",
+    [
+        # x86 without AVX-512 (AMD before Zen 4): comparisons and clamps by 256-bit halves
+        "-mno-avx512f",
+        # no AVX at all, the generic vector operators any GCC/Clang target has (ARM's path)
+        pytest.param(
+            "-mno-avx512f -mno-avx",
+            marks=pytest.mark.skipif(
+                platform.machine() not in ("x86_64", "AMD64"), reason="x86 flags"
+            ),
+        ),
+    ],
+)
+def test_native_portable_path(tmp_path, flags):
     """The kernel without AVX-512 (its portable vector code: other exp, loads and stores)
     against the reference, in a subprocess (the FFI targets are registered once a process)."""
     code = """
@@ -303,7 +318,7 @@ import jax, jax.numpy as jnp, numpy as np
 from hmt_jax.ops.scan_native import selective_scan_native, build_kernel, FLAGS
 from hmt_jax.ops.scan_common import selective_scan_reference
 from hmt_jax.tools.parity import scale_error
-assert '-mno-avx512f' in FLAGS
+assert '-mno-avx512f' in FLAGS, FLAGS
 r = np.random.default_rng(0)
 b, d, n, l = 2, 24, 16, 77
 args = [r.standard_normal((b, d, l)), r.standard_normal((b, d, l)) * 0.5,
@@ -320,7 +335,7 @@ errs = [scale_error(v1, v0)] + [scale_error(a, b) for a, b in zip(g1, g0)]
 print(max(errs))
 assert max(errs) <= 1e-5, errs
 """
-    env = {**os.environ, "HMT_JAX_KERNEL_FLAGS": "-mno-avx512f",
+    env = {**os.environ, "HMT_JAX_KERNEL_FLAGS": flags,
            "HMT_JAX_KERNEL_CACHE": str(tmp_path), "JAX_PLATFORMS": "cpu"}  # fmt: skip
     proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]

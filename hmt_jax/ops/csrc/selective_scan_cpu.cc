@@ -23,7 +23,7 @@
 #include <mutex>
 #include <vector>
 
-#if defined(__AVX512F__)
+#if defined(__AVX512F__) || defined(__AVX__)
 #include <immintrin.h>
 #endif
 
@@ -45,6 +45,46 @@ constexpr float kLn2 = 0.6931471805599453f;
 #define UNROLL_N _Pragma("GCC unroll 32")
 
 inline vf splat(float s) { return vf{} + s; }
+
+// Lane-wise max, min and comparisons (masks of all-ones lanes). GCC lowers a comparison or
+// ?: on a 16-lane vector to scalar code when the target has no 512-bit vectors (AVX2): in
+// exp2v's clamps that was most of the forward's time. On AVX the halves go through
+// 256-bit intrinsics; AVX-512 and other targets keep the vector extensions' operators.
+#if !defined(__AVX512F__) && defined(__AVX__)
+struct Halves {
+  __m256 lo, hi;
+};
+inline Halves halves(vf v) {
+  Halves h;
+  std::memcpy(&h, &v, sizeof v);
+  return h;
+}
+inline vf join(__m256 lo, __m256 hi) {
+  const Halves h{lo, hi};
+  vf v;
+  std::memcpy(&v, &h, sizeof v);
+  return v;
+}
+inline vf vmax(vf a, vf b) {
+  const Halves x = halves(a), y = halves(b);
+  return join(_mm256_max_ps(x.lo, y.lo), _mm256_max_ps(x.hi, y.hi));
+}
+inline vf vmin(vf a, vf b) {
+  const Halves x = halves(a), y = halves(b);
+  return join(_mm256_min_ps(x.lo, y.lo), _mm256_min_ps(x.hi, y.hi));
+}
+inline vi vgt(vf a, vf b) {
+  const Halves x = halves(a), y = halves(b);
+  return (vi)join(_mm256_cmp_ps(x.lo, y.lo, _CMP_GT_OQ), _mm256_cmp_ps(x.hi, y.hi, _CMP_GT_OQ));
+}
+#else
+inline vf vmax(vf a, vf b) { return a > b ? a : b; }
+inline vf vmin(vf a, vf b) { return a < b ? a : b; }
+inline vi vgt(vf a, vf b) { return a > b; }
+#endif
+// mask ? a : b by bits, for masks from vgt
+inline vf select(vi mask, vf a, vf b) { return (vf)(((vi)a & mask) | ((vi)b & ~mask)); }
+inline vf vabs(vf x) { return (vf)((vi)x & 0x7fffffff); }
 
 // 2^t per lane: t = k + f with f in [-0.5, 0.5], 2^f by a degree-5 polynomial fitted for
 // relative error (7.7e-8 over the interval, about one float32 ulp), times 2^k.
@@ -71,8 +111,7 @@ inline vf exp2v(vf t) {
 // to [-126, 126]: below, exp(delta A) is under 1.2e-38 (a decayed state), above it would
 // overflow in the reference too.
 inline vf exp2v(vf t) {
-  t = t < -126.0f ? splat(-126.0f) : t;
-  t = t > 126.0f ? splat(126.0f) : t;
+  t = vmin(vmax(t, splat(-126.0f)), splat(126.0f));
   const vf magic = splat(12582912.0f);
   vf tm = t + magic;
   vf f = t - (tm - magic);
@@ -91,9 +130,9 @@ inline vf log_1_2(vf w) {
   vi bits = (vi)w;
   vi e = (bits >> 23) - 127;
   vf m = (vf)((bits & 0x7fffff) | 0x3f800000);
-  vi big = m > 1.41421356f;
-  m = big ? m * 0.5f : m;
-  e = big ? e + 1 : e;
+  const vi big = vgt(m, splat(1.41421356f));
+  m = select(big, m * 0.5f, m);
+  e -= big;  // true lanes are -1
   vf sq = (m - 1.0f) / (m + 1.0f);
   vf s2 = sq * sq;
   vf series = 1.0f + s2 * (1.0f / 3 + s2 * (1.0f / 5 + s2 * (1.0f / 7 + s2 * (1.0f / 9))));
@@ -105,13 +144,14 @@ inline vf log_1_2(vf w) {
 // corrected to first order). sigmoid(x), softplus's derivative, shares exp(-|x|) and 1 / w:
 // it is 1 / w or t / w.
 inline vf softplus(vf x, vf* sig) {
-  vf ax = x < 0.0f ? -x : x;
+  const vf ax = vabs(x);
   vf t = vexp(-ax);
   vf w = 1.0f + t;
   vf r = 1.0f / w;
   vf l1p = log_1_2(w) + (t - (w - 1.0f)) * r;
-  if (sig) *sig = (x >= 0.0f ? splat(1.0f) : t) * r;
-  return (x > 0.0f ? x : vf{}) + l1p;
+  // x >= 0 is not x < 0, NaN aside: vgt(0, x) is false for x = 0, as x >= 0 is true
+  if (sig) *sig = select(vgt(splat(0.0f), x), t, splat(1.0f)) * r;
+  return vmax(x, vf{}) + l1p;
 }
 
 // The sums of W vectors' lanes in one vector, r[k] = sum(v[k]): a transpose by halves
@@ -341,10 +381,16 @@ inline void discretise(const Dims& s, vf bias, int64_t steps, vf* dt, vf* sig) {
 // and step. Sums over the states (y, and the delta / u gradients) go through per-position
 // tiles between groups. NS is N when it is one of the compiled sizes, 0 for any other N,
 // which then runs one state per group.
+#ifndef HMT_GF
+#define HMT_GF 16
+#endif
+#ifndef HMT_GB
+#define HMT_GB 8
+#endif
 template <int NS>
-constexpr int group_fwd() { return NS == 0 ? 1 : (NS < 16 ? NS : 16); }
+constexpr int group_fwd() { return NS == 0 ? 1 : (NS < HMT_GF ? NS : HMT_GF); }
 template <int NS>
-constexpr int group_bwd() { return NS == 0 ? 1 : (NS < 8 ? NS : 8); }
+constexpr int group_bwd() { return NS == 0 ? 1 : (NS < HMT_GB ? NS : HMT_GB); }
 
 template <int NS>
 void forward_block(const Dims& s, const float* u, const float* delta, const float* A,
