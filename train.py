@@ -69,6 +69,10 @@ def parse_command(argv=None) -> tuple[Config, str, dict]:
             const=False,
             help=f"HMT ablation: without {what}",
         )
+    p.add_argument("--d-state", type=int, help="HMT: SSM state size (default: the preset's)")
+    p.add_argument(
+        "--ssm-expand", type=int, help="HMT: VSS inner width / block width (default: the preset's)"
+    )
     p.add_argument("--epochs", type=int)
     p.add_argument("--batch-size", type=int)
     p.add_argument("--lr", type=float)

@@ -51,6 +51,10 @@ LEVERS: dict[str, dict] = {
     "positive_12r": dict(loss="positive", epochs=12),
     "positive_nozoom_b4": _B4,  # the embedded default since these measurements
     "positive_nozoom_b4_ggcnn2": dict(**_B4, model="ggcnn2"),
+    # what a cheaper step buys: d_state 4 and expand 1 make a small step 27% cheaper
+    # (benchmarks/model_bench.py), spent on more steps of the same batch
+    "positive_nozoom_b4_8r_d4e1": dict(**_B4, epochs=8, d_state=4, ssm_expand=1),
+    "positive_nozoom_b4_8r": dict(**_B4, epochs=8),
     "positive_nozoom_b4_grconvnet": dict(**_B4, model="grconvnet"),
     "positive_nozoom_12r": dict(**_P, epochs=12),
     "positive_zoom75_12r": dict(loss="positive", zoom=(0.75, 1.0), epochs=12),

@@ -213,11 +213,28 @@ def restore_state(path_or_manager, abstract_state, step=None, iterator=None):
     return restored["state"], restored["meta"]
 
 
+# The Config fields that shape the network: a checkpoint's own, whatever config evaluates it.
+NETWORK_FIELDS = (
+    "model",
+    "preset",
+    "modality",
+    "image_size",
+    "use_cnn",
+    "use_transformer",
+    "use_mamba",
+    "use_skips",
+    "d_state",
+    "ssm_expand",
+    "channel_size",
+    "dropout",
+)
+
+
 def load_model(checkpoint: str | Path, config=None):
     """-> (model in eval mode, config) from a checkpoint dir (a manager dir or a step dir).
 
-    ``config``: a Config to evaluate with; the network's own fields (model, preset, input,
-    ablations, GR-ConvNet width) come from the checkpoint's."""
+    ``config``: a Config to evaluate with; the network's own fields (``NETWORK_FIELDS``:
+    model, preset, input, ablations, SSM sizes, GR-ConvNet width) come from the checkpoint's."""
     import jax
     import orbax.checkpoint as ocp
     from flax import nnx
@@ -242,20 +259,8 @@ def load_model(checkpoint: str | Path, config=None):
         lambda s: manager.restore(s, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"],
     )
     saved = Config(**meta["config"])
-    network = (
-        "model",
-        "preset",
-        "modality",
-        "image_size",
-        "use_cnn",
-        "use_transformer",
-        "use_mamba",
-        "use_skips",
-        "channel_size",
-        "dropout",
-    )
     if config is not None:
-        saved = config.replace(**{f: getattr(saved, f) for f in network})
+        saved = config.replace(**{f: getattr(saved, f) for f in NETWORK_FIELDS})
     graphdef, state = init_state(saved)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
     restored, _ = restore_or_explain(manager, step, lambda s: restore_state(manager, abstract, s))

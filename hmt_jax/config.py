@@ -108,6 +108,11 @@ class Config:
     use_transformer: bool = True
     use_mamba: bool = True
     use_skips: bool = True
+    # HMT's SSM state size per channel and the VSS blocks' inner width factor (None: the
+    # preset's, 16 and 2 for paper and small): what the embedded default's 15-minute budget
+    # buys (docs/results.md, "Training levers").
+    d_state: int | None = None
+    ssm_expand: int | None = None
     # GR-ConvNet (--model grconvnet only): width and head dropout (None: 32 and 0.1), and a
     # weights file (hmt_jax.weights) to start training from; train_and_evaluate fills the
     # first two from the file.
@@ -177,6 +182,12 @@ class Config:
         if ablated and self.model != "hmt":
             flags = " ".join(f"--no-{name[4:]}" for name in ablated)
             raise ValueError(f"{flags}: ablations apply to --model hmt only, not {self.model!r}")
+        for f in ("d_state", "ssm_expand"):
+            value, flag = getattr(self, f), "--" + f.replace("_", "-")
+            if value is not None and self.model != "hmt":
+                raise ValueError(f"{flag}: applies to --model hmt only, not {self.model!r}")
+            if value is not None and value < 1:
+                raise ValueError(f"{flag} {value}: must be >= 1")
         gr = [
             f for f in ("channel_size", "dropout", "init_weights") if getattr(self, f) is not None
         ]

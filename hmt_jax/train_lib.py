@@ -70,8 +70,11 @@ def build_model(config: Config, *, rngs: nnx.Rngs) -> nnx.Module:
     if config.model == "hmt":
         from hmt_jax.models.hmt import HMT, HMTConfig
 
+        preset = HMTConfig.preset(config.preset)
         mcfg = dataclasses.replace(
-            HMTConfig.preset(config.preset),
+            preset,
+            d_state=getattr(config, "d_state", None) or preset.d_state,
+            ssm_expand=getattr(config, "ssm_expand", None) or preset.ssm_expand,
             in_channels=config.in_channels,
             image_size=config.image_size,
             scan_impl=config.scan_impl,

@@ -105,6 +105,24 @@ def test_ablation_switches_reach_the_model():
         _base(use_cnn=False, use_transformer=False, use_mamba=False)
 
 
+def test_ssm_sizes_reach_the_model_and_the_checkpoint_restore():
+    from hmt_jax.checkpoints import NETWORK_FIELDS
+
+    full = build_model(_base(), rngs=nnx.Rngs(0))
+    model = build_model(_base(d_state=2, ssm_expand=1), rngs=nnx.Rngs(0))
+    assert (model.config.d_state, model.config.ssm_expand) == (2, 1)
+    assert (full.config.d_state, full.config.ssm_expand) == (4, 2)  # the tiny preset's
+    assert num_params(model) < num_params(full)
+    # a checkpoint is rebuilt with its own sizes, not the evaluating config's
+    assert {"d_state", "ssm_expand"} <= set(NETWORK_FIELDS)
+    for f in ("d_state", "ssm_expand"):
+        flag = "--" + f.replace("_", "-")
+        with pytest.raises(ValueError, match=f"{flag}: applies to --model hmt only"):
+            _base(model="ggcnn2", **{f: 2})
+        with pytest.raises(ValueError, match=f"{flag} 0: must be >= 1"):
+            _base(**{f: 0})
+
+
 def test_train_cli_ablation_flags():
     import train
 
@@ -117,6 +135,9 @@ def test_train_cli_ablation_flags():
     )
     cfg, _ = train.parse_args([])
     assert cfg.use_cnn and cfg.use_skips
+    assert (cfg.d_state, cfg.ssm_expand) == (None, None)  # the preset's
+    cfg, _ = train.parse_args(["--d-state", "4", "--ssm-expand", "1"])
+    assert (cfg.d_state, cfg.ssm_expand) == (4, 1)
 
 
 # --------------------------------------------------------------------------- rendering

@@ -4,10 +4,11 @@ Same recurrence, same chunk-checkpointed backward as ``scan_fused`` (a sequentia
 discretises inside the step, never materialising ``(B, D, L, N)``; the backward recomputes
 each chunk's states from the state saved at its start), written as a C++ loop
 (``csrc/selective_scan_cpu.cc``) because on XLA:CPU every ``lax.scan`` step pays a loop
-overhead as large as the step's arithmetic at SS2D sizes. The kernel keeps 16 channels per
-vector and the state in registers, computes ``exp`` with its own vector polynomial (about
-one float32 ulp of relative error), and spreads the (batch, group, channel-block) problems
-over XLA's intra-op thread pool. docs/scan.md has the design, docs/benchmarks.md the
+overhead as large as the step's arithmetic at SS2D sizes. The kernel keeps as many channels
+per vector as the CPU's registers hold (16 with AVX-512, 8 with AVX2) and the state in
+registers, computes ``exp`` with its own vector polynomial (about one float32 ulp of relative
+error), and spreads the (batch, group, channel-block) problems over XLA's intra-op thread
+pool. docs/scan.md has the design, docs/benchmarks.md the
 figures.
 
 The kernel is compiled on first use with the system C++ compiler (``$CXX``, default
@@ -57,7 +58,9 @@ __all__ = [
 ]
 
 SOURCE = Path(__file__).with_name("csrc") / "selective_scan_cpu.cc"
-LANES = 16  # channels per vector in the kernel (its W)
+# Channels per block of the checkpoint layout (the kernel's CW, fixed by the interface; its
+# vectors hold 16, 8 or 4 of them by target, a block's lanes in 16 / W parts).
+LANES = 16
 # Positions per checkpoint. The backward's tiles per group of 8 states are 2 x (chunk + 1) x 8
 # vectors (66 KiB at 64, about L1), its checkpoints L/64 states; 16, 32, 128 and 256 were
 # no faster (docs/scan.md).

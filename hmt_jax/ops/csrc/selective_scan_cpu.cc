@@ -6,12 +6,14 @@
 // the per-step cost: XLA's loop overhead (~10 us a step) is as large as the step's
 // arithmetic, here a step is a few hundred vector instructions with the state in registers.
 //
-// Layout: 16 channels of one (batch, group) problem share a vector (lanes = channels), so
+// Layout: W channels of one (batch, group) problem share a vector (lanes = channels; W is
+// the target's native width: 16 with AVX-512, 8 with AVX, else 4), so
 // the state x[n] of a block is N vectors, exp(delta A) is a vector op per n, the sums over n
 // (y, and the delta/u gradients) are vertical adds, and only the B/C gradients (sums over
 // channels) need horizontal sums: per position, a group's 2 x 8 of them in one transpose.
 // Shapes (row-major, float32): u, delta, y (B, D, L); A (D, N); Bm, Cm (B, G, N, L);
-// checkpoints (B, G, nblk, nchunks, N, 16) with nblk = ceil((D / G) / 16).
+// checkpoints (B, G, nblk16, nchunks, N, 16) with nblk16 = ceil((D / G) / 16) whatever W is
+// (the interface's layout: a 16-channel block holds 16 / W of the kernel's blocks).
 
 #include <algorithm>
 #include <atomic>
@@ -23,7 +25,7 @@
 #include <mutex>
 #include <vector>
 
-#if defined(__AVX512F__) || defined(__AVX__)
+#if defined(__AVX512F__)
 #include <immintrin.h>
 #endif
 
@@ -33,7 +35,19 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-constexpr int W = 16;  // lanes per vector: one AVX-512 register, two AVX2 ones
+// Lanes per vector: the target's register width. GCC keeps a vector wider than the target's
+// registers in memory and lowers comparisons on it to scalar code: the 16-lane build ran
+// 2.5x slower on AVX2 than this 8-lane one (docs/scan.md, native).
+#if defined(__AVX512F__)
+#define HMT_W 16
+#elif defined(__AVX__)
+#define HMT_W 8
+#else
+#define HMT_W 4
+#endif
+constexpr int W = HMT_W;
+constexpr int CW = 16;       // lanes of the checkpoint layout (the interface's, fixed)
+constexpr int R = CW / W;    // kernel blocks per checkpoint block
 typedef float vf __attribute__((vector_size(W * sizeof(float))));
 typedef int32_t vi __attribute__((vector_size(W * sizeof(float))));
 
@@ -46,42 +60,10 @@ constexpr float kLn2 = 0.6931471805599453f;
 
 inline vf splat(float s) { return vf{} + s; }
 
-// Lane-wise max, min and comparisons (masks of all-ones lanes). GCC lowers a comparison or
-// ?: on a 16-lane vector to scalar code when the target has no 512-bit vectors (AVX2): in
-// exp2v's clamps that was most of the forward's time. On AVX the halves go through
-// 256-bit intrinsics; AVX-512 and other targets keep the vector extensions' operators.
-#if !defined(__AVX512F__) && defined(__AVX__)
-struct Halves {
-  __m256 lo, hi;
-};
-inline Halves halves(vf v) {
-  Halves h;
-  std::memcpy(&h, &v, sizeof v);
-  return h;
-}
-inline vf join(__m256 lo, __m256 hi) {
-  const Halves h{lo, hi};
-  vf v;
-  std::memcpy(&v, &h, sizeof v);
-  return v;
-}
-inline vf vmax(vf a, vf b) {
-  const Halves x = halves(a), y = halves(b);
-  return join(_mm256_max_ps(x.lo, y.lo), _mm256_max_ps(x.hi, y.hi));
-}
-inline vf vmin(vf a, vf b) {
-  const Halves x = halves(a), y = halves(b);
-  return join(_mm256_min_ps(x.lo, y.lo), _mm256_min_ps(x.hi, y.hi));
-}
-inline vi vgt(vf a, vf b) {
-  const Halves x = halves(a), y = halves(b);
-  return (vi)join(_mm256_cmp_ps(x.lo, y.lo, _CMP_GT_OQ), _mm256_cmp_ps(x.hi, y.hi, _CMP_GT_OQ));
-}
-#else
+// Lane-wise max, min and comparison (masks of all-ones lanes), named for readability.
 inline vf vmax(vf a, vf b) { return a > b ? a : b; }
 inline vf vmin(vf a, vf b) { return a < b ? a : b; }
 inline vi vgt(vf a, vf b) { return a > b; }
-#endif
 // mask ? a : b by bits, for masks from vgt
 inline vf select(vi mask, vf a, vf b) { return (vf)(((vi)a & mask) | ((vi)b & ~mask)); }
 inline vf vabs(vf x) { return (vf)((vi)x & 0x7fffffff); }
@@ -155,14 +137,14 @@ inline vf softplus(vf x, vf* sig) {
 }
 
 // The sums of W vectors' lanes in one vector, r[k] = sum(v[k]): a transpose by halves
-// (each stage folds pairs of vectors, halving the lanes each one's partial sums take), 15
-// pairwise shuffles and adds instead of W horizontal sums or W partial-sum vectors kept in
-// memory. The backward's dB and dC sums over channels go through it once per position.
+// (each stage folds pairs of vectors, halving the lanes each one's partial sums take),
+// W - 1 pairwise shuffles and adds instead of W horizontal sums or W partial-sum vectors
+// kept in memory. The backward's dB and dC sums over channels go through it once per
+// position. fold's stage 0 puts a's halves' sums in the low half and b's in the high half;
+// each later stage halves the segments again, down to one lane per vector.
 constexpr int kRed = W / 2;
-static_assert(W == 16, "lane_sums is written for 16 lanes");
+#if HMT_W == 16
 inline vf fold(vf a, vf b, int stage) {
-  // stage 0: lanes 0-7 of the result sum a's halves, 8-15 b's; each later stage halves the
-  // segments again (4, 2, 1 lanes per vector)
   switch (stage) {
     case 0:
       return __builtin_shufflevector(a, b, 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23) +
@@ -178,12 +160,33 @@ inline vf fold(vf a, vf b, int stage) {
              __builtin_shufflevector(a, b, 1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
   }
 }
+#elif HMT_W == 8
+inline vf fold(vf a, vf b, int stage) {
+  switch (stage) {
+    case 0:
+      return __builtin_shufflevector(a, b, 0, 1, 2, 3, 8, 9, 10, 11) +
+             __builtin_shufflevector(a, b, 4, 5, 6, 7, 12, 13, 14, 15);
+    case 1:
+      return __builtin_shufflevector(a, b, 0, 1, 4, 5, 8, 9, 12, 13) +
+             __builtin_shufflevector(a, b, 2, 3, 6, 7, 10, 11, 14, 15);
+    default:
+      return __builtin_shufflevector(a, b, 0, 2, 4, 6, 8, 10, 12, 14) +
+             __builtin_shufflevector(a, b, 1, 3, 5, 7, 9, 11, 13, 15);
+  }
+}
+#else
+inline vf fold(vf a, vf b, int stage) {
+  return stage == 0 ? __builtin_shufflevector(a, b, 0, 1, 4, 5) + __builtin_shufflevector(a, b, 2, 3, 6, 7)
+                    : __builtin_shufflevector(a, b, 0, 2, 4, 6) + __builtin_shufflevector(a, b, 1, 3, 5, 7);
+}
+#endif
 inline vf lane_sums(const vf* v) {
-  vf w8[8], w4[4], w2[2];
-  for (int m = 0; m < 8; ++m) w8[m] = fold(v[2 * m], v[2 * m + 1], 0);
-  for (int m = 0; m < 4; ++m) w4[m] = fold(w8[2 * m], w8[2 * m + 1], 1);
-  for (int m = 0; m < 2; ++m) w2[m] = fold(w4[2 * m], w4[2 * m + 1], 2);
-  return fold(w2[0], w2[1], 3);
+  vf cur[W];
+  for (int m = 0; m < W; ++m) cur[m] = v[m];
+  int stage = 0;
+  for (int count = W; count > 1; count /= 2, ++stage)
+    for (int m = 0; m < count / 2; ++m) cur[m] = fold(cur[2 * m], cur[2 * m + 1], stage);
+  return cur[0];
 }
 
 // Runs fn(0..total-1) on XLA's intra-op pool and the calling thread. The caller takes work
@@ -227,7 +230,7 @@ void parallel_for(ffi::ThreadPool& pool, int64_t total, const std::function<void
 }
 
 struct Dims {
-  int64_t b, d, l, n, g, dg, nblk, chunk, nchunks;
+  int64_t b, d, l, n, g, dg, nblk, nblk16, chunk, nchunks;  // nblk: of W channels
   bool softplus, has_z;
 };
 
@@ -243,6 +246,7 @@ Dims dims_of(const ffi::Buffer<ffi::F32>& u, const ffi::Buffer<ffi::F32>& A,
   s.g = bd[1];
   s.dg = s.d / s.g;
   s.nblk = (s.dg + W - 1) / W;
+  s.nblk16 = (s.dg + CW - 1) / CW;
   s.chunk = chunk;
   s.nchunks = (s.l + chunk - 1) / chunk;
   s.softplus = softplus;
@@ -363,6 +367,13 @@ Block block_of(const Dims& s, int64_t bg, int64_t blk, const float* Bm, const fl
   return k;
 }
 
+// Where kernel block blk of problem bg keeps its chunk-c state: N vectors CW floats apart
+// (its lanes of a 16-channel block of the checkpoint layout).
+template <typename F>  // float or const float
+inline F* ckpt_at(const Dims& s, F* ckpt, int64_t bg, int64_t blk, int64_t c) {
+  return ckpt + (((bg * s.nblk16 + blk / R) * s.nchunks + c) * s.n) * CW + (blk % R) * W;
+}
+
 // delta' = softplus(delta + bias) (or without softplus) of a tile, and d delta'/d delta.
 inline void discretise(const Dims& s, vf bias, int64_t steps, vf* dt, vf* sig) {
   for (int64_t t = 0; t < steps; ++t) {
@@ -381,16 +392,14 @@ inline void discretise(const Dims& s, vf bias, int64_t steps, vf* dt, vf* sig) {
 // and step. Sums over the states (y, and the delta / u gradients) go through per-position
 // tiles between groups. NS is N when it is one of the compiled sizes, 0 for any other N,
 // which then runs one state per group.
-#ifndef HMT_GF
-#define HMT_GF 16
+#ifndef HMT_GROUP_FWD
+#define HMT_GROUP_FWD (W == 16 ? 16 : 8)
 #endif
-#ifndef HMT_GB
-#define HMT_GB 8
-#endif
+constexpr int kGroupFwd = HMT_GROUP_FWD;  // 16 zmm registers of state, or 8 ymm / xmm ones
 template <int NS>
-constexpr int group_fwd() { return NS == 0 ? 1 : (NS < HMT_GF ? NS : HMT_GF); }
+constexpr int group_fwd() { return NS == 0 ? 1 : (NS < kGroupFwd ? NS : kGroupFwd); }
 template <int NS>
-constexpr int group_bwd() { return NS == 0 ? 1 : (NS < HMT_GB ? NS : HMT_GB); }
+constexpr int group_bwd() { return NS == 0 ? 1 : (NS < kRed ? NS : kRed); }
 
 template <int NS>
 void forward_block(const Dims& s, const float* u, const float* delta, const float* A,
@@ -406,7 +415,8 @@ void forward_block(const Dims& s, const float* u, const float* delta, const floa
   Prefetch pf;
   for (int64_t c = 0; c < s.nchunks; ++c) {
     const int64_t l0 = c * s.chunk, steps = std::min(s.chunk, s.l - l0);
-    std::memcpy(ckpt + ((item * s.nchunks + c) * n) * W, state.data(), n * sizeof(vf));
+    float* saved = ckpt_at(s, ckpt, k.bg, k.blk, c);
+    for (int64_t j = 0; j < n; ++j) std::memcpy(saved + j * CW, &state[j], sizeof(vf));
     pf.reset(0);
     if (c + 1 < s.nchunks) {
       const int64_t l1 = l0 + s.chunk;
@@ -521,8 +531,8 @@ void backward_problem(const Dims& s, const float* u, const float* delta, const f
           }
         }
       }
-      std::memcpy(x0.data(), ckpt + (((bg * s.nblk + blk) * s.nchunks + c) * n) * W,
-                  n * sizeof(vf));
+      const float* saved = ckpt_at(s, ckpt, bg, blk, c);
+      for (int64_t j = 0; j < n; ++j) std::memcpy(&x0[j], saved + j * CW, sizeof(vf));
       load_tile(u + k.row0 + l0, s.l, k.width, steps, ut.data());
       load_tile(delta + k.row0 + l0, s.l, k.width, steps, dt.data());
       discretise(s, bias[i], steps, dt.data(), sig.data());
@@ -673,7 +683,7 @@ ffi::Error check(const Dims& s, const ffi::Buffer<ffi::F32>& delta,
     return ffi::Error::InvalidArgument("D / delta_bias must have D elements");
   if (s.has_z && count(z) != s.b * s.d * s.l)
     return ffi::Error::InvalidArgument("z must have the shape of u");
-  if (ckpt_count != s.b * s.g * s.nblk * s.nchunks * s.n * W)
+  if (ckpt_count != s.b * s.g * s.nblk16 * s.nchunks * s.n * CW)
     return ffi::Error::InvalidArgument("checkpoint buffer has the wrong size");
   return ffi::Error::Success();
 }
