@@ -29,8 +29,8 @@ _EMBEDDED = dict(
     lr=1e-3,
     lr_schedule="cosine",
     batch_size=4,
-    epochs=6,
-    max_steps_per_epoch=100,
+    epochs=5,
+    max_steps_per_epoch=160,
     loss="positive",
     zoom=(1.0, 1.0),
     folds=1,
@@ -41,19 +41,25 @@ DATASET_DEFAULTS: dict[str, dict[str, Any]] = {
     "cornell": dict(lr=2e-4, batch_size=8, epochs=100, folds=5, split="image"),
     "jacquard": dict(lr=1e-3, batch_size=8, epochs=200, folds=1, val_fraction=0.1, split="image"),
     "ocid_grasp": dict(lr=1e-3, batch_size=8, epochs=80, folds=5, split="image"),
-    # Ours: sized so that `python train.py` (small preset) on a 2-core CPU stays near 15
-    # minutes: 6 rounds of 100 steps of 4 images (2400 images), each ended by a validation
-    # pass, warm-up and cosine decay. Against GR-ConvNet's recipe (plain mean loss, zoom
-    # augmentation, here with batch 8): the positive-pixel means of the angle and width maps
-    # (the plain mean left the angle unlearnt), no zoom (it biased the openings) and twice
-    # the steps of half the batch, on the same images (measured gains: docs/results.md,
-    # "Training levers"). --max-steps-per-epoch 0: full epochs.
+    # Ours: sized so that `python train.py` (the small HMT with EMBEDDED_HMT's cheaper SSM) on
+    # a 2-core CPU stays within 15 minutes: 5 rounds of 160 steps of 4 images (3200 images),
+    # each ended by a validation pass, warm-up and cosine decay. Against GR-ConvNet's recipe
+    # (plain mean loss, zoom augmentation, here with batch 8): the positive-pixel means of the
+    # angle and width maps (the plain mean left the angle unlearnt), no zoom (it biased the
+    # openings), steps of half the batch, and the steps a cheaper SSM buys (measured gains:
+    # docs/results.md, "Training levers"). --max-steps-per-epoch 0: full epochs.
     "synthetic_grasp": _EMBEDDED,
     # Physics-labelled benchmark scenes (data/sim_grasp): the synthetic set's settings, so the
     # two train alike; --split object keeps each object (isolated) or object pool (clutter)
     # on one side.
     "sim_grasp": _EMBEDDED,
 }
+
+# The embedded default's network on top of the small preset: a cheaper SSM (state size 4
+# instead of 16, inner width 1x instead of 2x) makes a train step ~30% cheaper, spent on more
+# steps in the 15-minute budget (docs/results.md, "Training levers"). Applied by for_dataset
+# on the embedded datasets with --model hmt and the small preset only; a value given wins.
+EMBEDDED_HMT = dict(d_state=4, ssm_expand=1)
 
 # The HMT presets' input sizes (hmt_jax.models.hmt.HMTConfig.preset); baselines take any.
 PRESET_IMAGE_SIZE = {"paper": 224, "small": 224, "tiny": 64}
@@ -239,11 +245,19 @@ class Config:
 
     @classmethod
     def for_dataset(cls, dataset: str = "synthetic_grasp", **overrides) -> Config:
-        """The paper's settings for ``dataset``, then ``overrides`` (None values ignored)."""
+        """The paper's settings for ``dataset``, then ``overrides`` (None values ignored);
+        on the embedded datasets the small HMT also gets ``EMBEDDED_HMT``."""
         if dataset not in DATASET_DEFAULTS:
             raise ValueError(f"--dataset {dataset!r}: choose from {tuple(DATASET_DEFAULTS)}")
         values = dict(DATASET_DEFAULTS[dataset])
         values.update({k: v for k, v in overrides.items() if v is not None})
+        embedded = DATASET_DEFAULTS[dataset] is _EMBEDDED
+        if (
+            embedded
+            and values.get("model", "hmt") == "hmt"
+            and values.get("preset") in (None, "small")
+        ):
+            values = {**EMBEDDED_HMT, **values}
         return cls(dataset=dataset, **values)
 
     def replace(self, **changes) -> Config:

@@ -135,9 +135,9 @@ def test_train_cli_ablation_flags():
     )
     cfg, _ = train.parse_args([])
     assert cfg.use_cnn and cfg.use_skips
-    assert (cfg.d_state, cfg.ssm_expand) == (None, None)  # the preset's
-    cfg, _ = train.parse_args(["--d-state", "4", "--ssm-expand", "1"])
-    assert (cfg.d_state, cfg.ssm_expand) == (4, 1)
+    assert (cfg.d_state, cfg.ssm_expand) == (4, 1)  # the embedded default's small HMT
+    cfg, _ = train.parse_args(["--d-state", "16", "--ssm-expand", "2"])
+    assert (cfg.d_state, cfg.ssm_expand) == (16, 2)
 
 
 # --------------------------------------------------------------------------- rendering

@@ -76,15 +76,24 @@ def _rect(row, col, angle, length, width):
 
 
 def test_the_embedded_default_uses_the_levers_and_the_paper_protocols_do_not():
+    from hmt_jax.config import EMBEDDED_HMT
     from hmt_jax.data.transforms import PROTOCOLS
 
     synthetic = Config.for_dataset("synthetic_grasp")
     assert synthetic.loss == "positive" and synthetic.zoom == (1.0, 1.0)
+    assert (synthetic.d_state, synthetic.ssm_expand) == (4, 1) == tuple(EMBEDDED_HMT.values())
+    assert Config.for_dataset("sim_grasp").d_state == 4  # trains like synthetic_grasp
+    # the cheaper SSM belongs to the small HMT: other networks and presets keep their own
+    for other in (dict(model="grconvnet"), dict(model="ggcnn2"), dict(preset="tiny")):
+        cfg = Config.for_dataset("synthetic_grasp", **other)
+        assert (cfg.d_state, cfg.ssm_expand) == (None, None), other
+    assert Config.for_dataset("synthetic_grasp", d_state=16).d_state == 16  # a flag wins
     for name in ("cornell", "jacquard", "ocid_grasp"):
         paper = Config.for_dataset(name)
         # GR-ConvNet's loss and its loaders' zoom: the protocol's own range is used.
         assert paper.loss == "mean" and paper.zoom is None
         assert PROTOCOLS[name].zoom == (0.5, 1.0)
+        assert (paper.d_state, paper.ssm_expand) == (None, None)  # the paper's SSM
 
 
 def test_failure_causes_by_counterfactual_edits():
