@@ -114,6 +114,8 @@ BREAKDOWN = {
     "no CNN": dict(use_cnn=False),
     "no skips": dict(use_skips=False),
     "d_state 4": dict(d_state=4),
+    # the embedded default's network (hmt_jax.config.EMBEDDED_HMT)
+    "d_state 4, expand 1": dict(d_state=4, ssm_expand=1),
 }
 
 

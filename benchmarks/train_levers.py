@@ -49,10 +49,11 @@ LEVERS: dict[str, dict] = {
     "positive_nozoom": _P,
     "reference_12r": dict(epochs=12),
     "positive_12r": dict(loss="positive", epochs=12),
-    "positive_nozoom_b4": _B4,  # the embedded default since these measurements
+    "positive_nozoom_b4": _B4,  # the default of the first lever measurements
     "positive_nozoom_b4_ggcnn2": dict(**_B4, model="ggcnn2"),
-    # what a cheaper step buys: d_state 4 and expand 1 make a small step 27% cheaper
-    # (benchmarks/model_bench.py), spent on more steps of the same batch
+    # what a cheaper step buys: d_state 4 and expand 1 make a small step 40% cheaper
+    # (benchmarks/model_bench.py --breakdown), spent on more steps of the same batch; the
+    # embedded default trains exactly this (800 steps), validated every 160 steps
     "positive_nozoom_b4_8r_d4e1": dict(**_B4, epochs=8, d_state=4, ssm_expand=1),
     "positive_nozoom_b4_8r": dict(**_B4, epochs=8),
     "positive_nozoom_b4_grconvnet": dict(**_B4, model="grconvnet"),

@@ -184,12 +184,16 @@ def test_model_bench_breakdown_variant_and_table():
     assert r["forward_ms"] > 0
 
     # the table reads each variant's saving off the full model's step, in BREAKDOWN's order
-    steps = [1000.0, 400.0, 900.0, 950.0, 990.0, 700.0]
+    steps = [1000.0, 400.0, 900.0, 950.0, 990.0, 700.0, 650.0]
     fake = [{"params": 1e6, "forward_ms": 1.0, "train_step_ms": t} for t in steps]
     rows = mb._breakdown_table(fake, 8)
     assert rows[2].startswith("| full |") and rows[2].endswith("| - | - |")
     assert rows[3] == "| no Mamba | 1.00 M | 1.0 | 400 | 600 | 60% |"
-    assert rows[-1].startswith("| d_state 4 |") and rows[-1].endswith("| 300 | 30% |")
+    assert rows[-2].startswith("| d_state 4 |") and rows[-2].endswith("| 300 | 30% |")
+    assert rows[-1].startswith("| d_state 4, expand 1 |") and rows[-1].endswith("| 350 | 35% |")
+    from hmt_jax.config import EMBEDDED_HMT
+
+    assert mb.BREAKDOWN["d_state 4, expand 1"] == EMBEDDED_HMT  # the default's network
 
 
 def test_model_bench_breakdown_refuses_several_presets(capsys):

@@ -148,3 +148,13 @@ def test_every_lever_is_a_valid_config():
         assert cfg.seed == 1 and cfg.dataset == "synthetic_grasp"
     with pytest.raises(ValueError, match="--levers 'nope'"):
         levers.lever_config("nope", 0)
+    # the embedded default trains what the lever that decided it trained: the same steps
+    # (rounds only mark the validations; the data stream and schedule run over all steps)
+    lever = levers.lever_config("positive_nozoom_b4_8r_d4e1", 0).to_dict()
+    default = Config.for_dataset("synthetic_grasp").to_dict()
+    rounds = ("epochs", "max_steps_per_epoch")
+    assert lever["epochs"] * lever["max_steps_per_epoch"] == (
+        default["epochs"] * default["max_steps_per_epoch"]
+    )
+    differ = {k for k in default if k not in rounds and default[k] != lever[k]}
+    assert differ == set(), {k: (default[k], lever[k]) for k in differ}
