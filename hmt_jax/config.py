@@ -191,11 +191,14 @@ class Config:
             flags = " ".join(f"--no-{name[4:]}" for name in ablated)
             raise ValueError(f"{flags}: ablations apply to --model hmt only, not {self.model!r}")
         for f in ("d_state", "ssm_expand"):
-            value, flag = getattr(self, f), "--" + f.replace("_", "-")
+            value = getattr(self, f)
             if value is not None and self.model != "hmt":
-                raise ValueError(f"{flag}: applies to --model hmt only, not {self.model!r}")
-            if value is not None and value < 1:
-                raise ValueError(f"{flag} {value}: must be >= 1")
+                # HMT's sizes do not apply: dropped, so that the embedded default's config
+                # can become a baseline's (experiments, replace(model=...)); a flag given
+                # with another --model is refused by for_dataset
+                object.__setattr__(self, f, None)
+            elif value is not None and value < 1:
+                raise ValueError(f"--{f.replace('_', '-')} {value}: must be >= 1")
         gr = [
             f for f in ("channel_size", "dropout", "init_weights") if getattr(self, f) is not None
         ]
@@ -253,6 +256,10 @@ class Config:
             raise ValueError(f"--dataset {dataset!r}: choose from {tuple(DATASET_DEFAULTS)}")
         values = dict(DATASET_DEFAULTS[dataset])
         values.update({k: v for k, v in overrides.items() if v is not None})
+        for f in EMBEDDED_HMT:
+            if overrides.get(f) is not None and values.get("model", "hmt") != "hmt":
+                flag = "--" + f.replace("_", "-")
+                raise ValueError(f"{flag}: applies to --model hmt only, not {values['model']!r}")
         embedded = DATASET_DEFAULTS[dataset] is _EMBEDDED
         if (
             embedded

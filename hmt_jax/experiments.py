@@ -344,6 +344,9 @@ def table_json(plan: Plan, reports: dict[str, dict], command: str = "") -> dict:
         for k in ("dataset", "dataset_config", "split", "folds", "val_fraction", "preset")
         + ("image_size", "epochs", "max_steps_per_epoch", "batch_size", "lr", "lr_schedule", "seed")
     }
+    # the HMT rows' SSM sizes (None: the preset's), whichever network the first row is
+    hmt = next((r.config for r in plan.runs if r.config.model == "hmt"), base)
+    settings.update(d_state=hmt.d_state, ssm_expand=hmt.ssm_expand)
     return {
         "table": plan.table,
         "title": TABLES[plan.table],
@@ -401,9 +404,11 @@ def render_markdown(table: dict) -> str:
     out = [f"#### `{name}`: {table['title']}", ""]
     if table["command"]:
         out += ["```", table["command"], "```", ""]
+    ssm = [f"{k} {s[k]}" for k in ("d_state", "ssm_expand") if s.get(k) is not None]
     out += [
-        f"{data}, {s['split']}-wise split, {protocol}; HMT preset {s['preset']}, "
-        f"{s['image_size']} px; {s['epochs']} epoch(s){steps} (budget {s['budget']}), batch "
+        f"{data}, {s['split']}-wise split, {protocol}; HMT preset {s['preset']}"
+        + (f" ({', '.join(ssm)})" if ssm else "")
+        + f", {s['image_size']} px; {s['epochs']} epoch(s){steps} (budget {s['budget']}), batch "
         f"{s['batch_size']}, lr {s['lr']} ({s.get('lr_schedule', 'constant')}), seed "
         f"{s['seed']}. Accuracy: top-1 grasp accuracy "
         "(%) after the last epoch on the held-out images"

@@ -118,7 +118,10 @@ def test_ssm_sizes_reach_the_model_and_the_checkpoint_restore():
     for f in ("d_state", "ssm_expand"):
         flag = "--" + f.replace("_", "-")
         with pytest.raises(ValueError, match=f"{flag}: applies to --model hmt only"):
-            _base(model="ggcnn2", **{f: 2})
+            _base(model="ggcnn2", **{f: 2})  # a flag given with another network
+        # a config that carries them becomes a baseline's without them
+        hmt = Config.for_dataset("synthetic_grasp")
+        assert getattr(hmt, f) is not None and getattr(hmt.replace(model="ggcnn2"), f) is None
         with pytest.raises(ValueError, match=f"{flag} 0: must be >= 1"):
             _base(**{f: 0})
 
@@ -211,6 +214,11 @@ def test_baselines_markdown_long_layout():
     md = ex.render_markdown(ex.table_json(plan, {r.name: _report(0.5) for r in plan.runs}))
     assert "| Method | Input | Accuracy (%) | Time (ms) |" in md.splitlines()
     assert "| GR-ConvNet | RGB-D | 50.00 | 2.0 |" in md.splitlines()
+    assert "HMT preset tiny, 64 px" in md  # the preset's own SSM: nothing to say
+    # the embedded default's small HMT: its SSM sizes are in the settings line
+    plan = ex.make_plan("baselines", Config.for_dataset("synthetic_grasp"))
+    md = ex.render_markdown(ex.table_json(plan, {r.name: _report(0.5) for r in plan.runs}))
+    assert "HMT preset small (d_state 4, ssm_expand 1), 224 px" in md
 
 
 # --------------------------------------------------------------------------- running
