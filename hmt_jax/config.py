@@ -57,8 +57,10 @@ DATASET_DEFAULTS: dict[str, dict[str, Any]] = {
     "sim_grasp": _EMBEDDED,
 }
 
+# HMT's SSM sizes in Config (None: the preset's); they apply to --model hmt only.
+SSM_FIELDS = ("d_state", "ssm_expand")
 # The embedded default's network on top of the small preset: a cheaper SSM (state size 4
-# instead of 16, inner width 1x instead of 2x) makes a train step ~30% cheaper, spent on more
+# instead of 16, inner width 1x instead of 2x) makes a train step 40% cheaper, spent on more
 # steps in the 15-minute budget (docs/results.md, "Training levers"). Applied by for_dataset
 # on the embedded datasets with --model hmt and the small preset only; a value given wins.
 EMBEDDED_HMT = dict(d_state=4, ssm_expand=1)
@@ -190,7 +192,7 @@ class Config:
         if ablated and self.model != "hmt":
             flags = " ".join(f"--no-{name[4:]}" for name in ablated)
             raise ValueError(f"{flags}: ablations apply to --model hmt only, not {self.model!r}")
-        for f in ("d_state", "ssm_expand"):
+        for f in SSM_FIELDS:
             value = getattr(self, f)
             if value is not None and self.model != "hmt":
                 # HMT's sizes do not apply: dropped, so that the embedded default's config
@@ -256,7 +258,7 @@ class Config:
             raise ValueError(f"--dataset {dataset!r}: choose from {tuple(DATASET_DEFAULTS)}")
         values = dict(DATASET_DEFAULTS[dataset])
         values.update({k: v for k, v in overrides.items() if v is not None})
-        for f in EMBEDDED_HMT:
+        for f in SSM_FIELDS:
             if overrides.get(f) is not None and values.get("model", "hmt") != "hmt":
                 flag = "--" + f.replace("_", "-")
                 raise ValueError(f"{flag}: applies to --model hmt only, not {values['model']!r}")

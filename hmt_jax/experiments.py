@@ -39,7 +39,15 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from hmt_jax import cli
-from hmt_jax.config import DATASET_DEFAULTS, LR_SCHEDULES, MODALITIES, PRESETS, SPLITS, Config
+from hmt_jax.config import (
+    DATASET_DEFAULTS,
+    LR_SCHEDULES,
+    MODALITIES,
+    PRESETS,
+    SPLITS,
+    SSM_FIELDS,
+    Config,
+)
 from hmt_jax.files import atomic_write_text
 from hmt_jax.workdir import RESUMABLE_CHANGES, config_differences
 
@@ -346,7 +354,7 @@ def table_json(plan: Plan, reports: dict[str, dict], command: str = "") -> dict:
     }
     # the HMT rows' SSM sizes (None: the preset's), whichever network the first row is
     hmt = next((r.config for r in plan.runs if r.config.model == "hmt"), base)
-    settings.update(d_state=hmt.d_state, ssm_expand=hmt.ssm_expand)
+    settings.update({f: getattr(hmt, f) for f in SSM_FIELDS})
     return {
         "table": plan.table,
         "title": TABLES[plan.table],
@@ -404,7 +412,7 @@ def render_markdown(table: dict) -> str:
     out = [f"#### `{name}`: {table['title']}", ""]
     if table["command"]:
         out += ["```", table["command"], "```", ""]
-    ssm = [f"{k} {s[k]}" for k in ("d_state", "ssm_expand") if s.get(k) is not None]
+    ssm = [f"{k} {s[k]}" for k in SSM_FIELDS if s.get(k) is not None]
     out += [
         f"{data}, {s['split']}-wise split, {protocol}; HMT preset {s['preset']}"
         + (f" ({', '.join(ssm)})" if ssm else "")
