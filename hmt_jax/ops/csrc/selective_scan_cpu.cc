@@ -10,7 +10,7 @@
 // the target's native width: 16 with AVX-512, 8 with AVX, else 4), so
 // the state x[n] of a block is N vectors, exp(delta A) is a vector op per n, the sums over n
 // (y, and the delta/u gradients) are vertical adds, and only the B/C gradients (sums over
-// channels) need horizontal sums: per position, a group's 2 x 8 of them in one transpose.
+// channels) need horizontal sums: per position, a group's 2 x W/2 of them in one transpose.
 // Shapes (row-major, float32): u, delta, y (B, D, L); A (D, N); Bm, Cm (B, G, N, L);
 // checkpoints (B, G, nblk16, nchunks, N, 16) with nblk16 = ceil((D / G) / 16) whatever W is
 // (the interface's layout: a 16-channel block holds 16 / W of the kernel's blocks).
@@ -36,8 +36,8 @@ namespace ffi = xla::ffi;
 namespace {
 
 // Lanes per vector: the target's register width. GCC keeps a vector wider than the target's
-// registers in memory and lowers comparisons on it to scalar code: the 16-lane build ran
-// 2.5x slower on AVX2 than this 8-lane one (docs/scan.md, native).
+// registers in memory and lowers comparisons on it to scalar code: on AVX2 the 16-lane build
+// ran the forward 2.4x and the backward 1.9x slower than this 8-lane one (docs/scan.md).
 #if defined(__AVX512F__)
 #define HMT_W 16
 #elif defined(__AVX__)
@@ -392,10 +392,7 @@ inline void discretise(const Dims& s, vf bias, int64_t steps, vf* dt, vf* sig) {
 // and step. Sums over the states (y, and the delta / u gradients) go through per-position
 // tiles between groups. NS is N when it is one of the compiled sizes, 0 for any other N,
 // which then runs one state per group.
-#ifndef HMT_GROUP_FWD
-#define HMT_GROUP_FWD (W == 16 ? 16 : 8)
-#endif
-constexpr int kGroupFwd = HMT_GROUP_FWD;  // 16 zmm registers of state, or 8 ymm / xmm ones
+constexpr int kGroupFwd = W == 16 ? 16 : 8;  // 16 zmm registers of state, or 8 ymm / xmm ones
 template <int NS>
 constexpr int group_fwd() { return NS == 0 ? 1 : (NS < kGroupFwd ? NS : kGroupFwd); }
 template <int NS>
