@@ -84,6 +84,11 @@ def parse_command(argv=None) -> tuple[Config, str, dict]:
         "mean over grasp pixels (synthetic_grasp's default)",
     )
     p.add_argument(
+        "--width-weight",
+        type=float,
+        help="multiplies the width map's loss terms (1: the paper protocols' equal weights)",
+    )
+    p.add_argument(
         "--zoom",
         type=float,
         nargs=2,

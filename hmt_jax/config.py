@@ -30,10 +30,11 @@ from typing import Any
 _EMBEDDED = dict(
     lr=1e-3,
     lr_schedule="cosine",
-    batch_size=4,
+    batch_size=2,
     epochs=5,
-    max_steps_per_epoch=160,
+    max_steps_per_epoch=320,
     loss="positive",
+    width_weight=5.0,
     zoom=(1.0, 1.0),
     folds=1,
     val_fraction=0.1,
@@ -44,11 +45,12 @@ DATASET_DEFAULTS: dict[str, dict[str, Any]] = {
     "jacquard": dict(lr=1e-3, batch_size=8, epochs=200, folds=1, val_fraction=0.1, split="image"),
     "ocid_grasp": dict(lr=1e-3, batch_size=8, epochs=80, folds=5, split="image"),
     # Ours: sized so that `python train.py` (the small HMT with EMBEDDED_HMT's cheaper SSM) on
-    # a 2-core CPU stays within 15 minutes: 5 rounds of 160 steps of 4 images (3200 images),
+    # a 2-core CPU stays within 15 minutes: 5 rounds of 320 steps of 2 images (3200 images),
     # each ended by a validation pass, warm-up and cosine decay. Against GR-ConvNet's recipe
     # (plain mean loss, zoom augmentation, here with batch 8): the positive-pixel means of the
-    # angle and width maps (the plain mean left the angle unlearnt), no zoom (it biased the
-    # openings), steps of half the batch, and the steps a cheaper SSM buys (measured gains:
+    # angle and width maps (the plain mean left the angle unlearnt), the width map's terms
+    # weighted 5x (its errors were the first failure cause), no zoom (it biased the openings),
+    # steps of a quarter of the batch, and the steps a cheaper SSM buys (measured gains:
     # docs/results.md, "Training levers"). --max-steps-per-epoch 0: full epochs.
     "synthetic_grasp": _EMBEDDED,
     # Physics-labelled benchmark scenes (data/sim_grasp): the synthetic set's settings, so the
@@ -138,6 +140,9 @@ class Config:
     # "mean": the plain mean smooth L1 per map (GR-ConvNet's and the paper's loss); "positive":
     # plus the angle and width maps' mean over grasp pixels (hmt_jax.models.loss).
     loss: str = "mean"
+    # Multiplies the width map's loss terms ("width" and, with --loss positive, "width_pos");
+    # 1: the paper's equal weights (hmt_jax.models.loss).
+    width_weight: float = 1.0
     seed: int = 0
     max_steps_per_epoch: int | None = None  # truncate epochs (quick checks and tests).
     max_consecutive_nonfinite: int = 20  # this many skipped steps in a row stop the run.
@@ -231,6 +236,8 @@ class Config:
                 raise ValueError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be >= 1")
         if self.lr <= 0:
             raise ValueError(f"--lr {self.lr}: must be > 0")
+        if not self.width_weight > 0:
+            raise ValueError(f"--width-weight {self.width_weight}: must be > 0")
         for name, low in (
             ("max_steps_per_epoch", 0),
             ("checkpoint_every_steps", 0),

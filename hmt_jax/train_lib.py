@@ -52,7 +52,7 @@ from hmt_jax.cli import RunError
 from hmt_jax.config import Config
 from hmt_jax.evaluation import EvalResult, aggregate_folds, evaluate_config, gather_results
 from hmt_jax.files import atomic_write_text
-from hmt_jax.models.loss import grasp_loss_terms
+from hmt_jax.models.loss import grasp_loss_terms, total_loss
 from hmt_jax.workdir import claim_workdir, truncate_metrics
 
 log = logging.getLogger("hmt_jax.train")
@@ -124,7 +124,7 @@ def init_state(config: Config, seed: int = 0, total_steps: int | None = None):
     return nnx.split((model, build_optimizer(model, config, total_steps)))
 
 
-def make_train_step(graphdef, loss_weighting: str = "mean"):
+def make_train_step(graphdef, loss_weighting: str = "mean", width_weight: float = 1.0):
     """One Adam step on a batch; a non-finite loss or gradient leaves the state untouched.
 
     ``state`` is the nnx state of (model, optimiser); the step returns the new state and the
@@ -139,7 +139,7 @@ def make_train_step(graphdef, loss_weighting: str = "mean"):
         def loss_fn(model):
             pred = model(batch["image"])
             terms = grasp_loss_terms(pred, batch["target"], loss_weighting)
-            return sum(terms.values()), terms
+            return total_loss(terms, width_weight), terms
 
         (loss, terms), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
         finite = jnp.isfinite(loss) & jnp.all(
@@ -253,7 +253,9 @@ def _setup(config: Config, workdir: Path, data) -> tuple[_Fold, Any]:
         data=data,
         mesh=mesh,
         graphdef=graphdef,
-        train_step=jax.jit(make_train_step(graphdef, config.loss), donate_argnums=0),
+        train_step=jax.jit(
+            make_train_step(graphdef, config.loss, config.width_weight), donate_argnums=0
+        ),
         predict=jax.jit(make_predict_fn(graphdef)),
         latest=latest,
         best=best,

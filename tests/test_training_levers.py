@@ -42,6 +42,20 @@ def test_positive_weighting_adds_grasp_pixel_means():
     np.testing.assert_allclose(total, sum(float(v) for v in terms.values()), rtol=1e-6)
 
 
+@pytest.mark.parametrize("weighting", ["mean", "positive"])
+def test_width_weight_scales_only_the_width_terms(weighting):
+    rng = np.random.default_rng(1)
+    pred = jnp.asarray(rng.normal(0, 1, (2, 8, 8, 4)).astype(np.float32))
+    target = rng.uniform(0, 1, (2, 8, 8, 4)).astype(np.float32)
+    target[..., 0] = rng.random((2, 8, 8)) < 0.2
+    terms = {k: float(v) for k, v in grasp_loss_terms(pred, jnp.asarray(target), weighting).items()}
+    width = sum(v for k, v in terms.items() if k.startswith("width"))
+    assert width > 0
+    plain = float(grasp_loss(pred, jnp.asarray(target), weighting))
+    weighted = float(grasp_loss(pred, jnp.asarray(target), weighting, width_weight=4.0))
+    np.testing.assert_allclose(weighted, plain + 3.0 * width, rtol=1e-6)
+
+
 def test_positive_weighting_without_grasp_pixels_is_the_plain_loss():
     pred = jnp.ones((1, 4, 4, 4))
     target = jnp.zeros((1, 4, 4, 4))
@@ -59,6 +73,7 @@ def test_positive_weighting_without_grasp_pixels_is_the_plain_loss():
         (dict(zoom=(1.0, 0.5)), "--zoom"),
         (dict(zoom=(0.5, 1.5)), "--zoom"),
         (dict(train_scenes=-1), "--train-scenes -1"),
+        (dict(width_weight=0.0), "--width-weight 0.0"),
         (dict(dataset="cornell", train_scenes=10), "only for synthetic_grasp"),
     ],
 )
@@ -81,6 +96,7 @@ def test_the_embedded_default_uses_the_levers_and_the_paper_protocols_do_not():
 
     synthetic = Config.for_dataset("synthetic_grasp")
     assert synthetic.loss == "positive" and synthetic.zoom == (1.0, 1.0)
+    assert synthetic.width_weight == 5.0
     assert (synthetic.d_state, synthetic.ssm_expand) == (4, 1) == tuple(EMBEDDED_HMT.values())
     assert Config.for_dataset("sim_grasp").d_state == 4  # trains like synthetic_grasp
     # the cheaper SSM belongs to the small HMT: other networks and presets keep their own
@@ -91,7 +107,7 @@ def test_the_embedded_default_uses_the_levers_and_the_paper_protocols_do_not():
     for name in ("cornell", "jacquard", "ocid_grasp"):
         paper = Config.for_dataset(name)
         # GR-ConvNet's loss and its loaders' zoom: the protocol's own range is used.
-        assert paper.loss == "mean" and paper.zoom is None
+        assert paper.loss == "mean" and paper.zoom is None and paper.width_weight == 1.0
         assert PROTOCOLS[name].zoom == (0.5, 1.0)
         assert (paper.d_state, paper.ssm_expand) == (None, None)  # the paper's SSM
 
@@ -148,13 +164,8 @@ def test_every_lever_is_a_valid_config():
         assert cfg.seed == 1 and cfg.dataset == "synthetic_grasp"
     with pytest.raises(ValueError, match="--levers 'nope'"):
         levers.lever_config("nope", 0)
-    # the embedded default trains what the lever that decided it trained: the same steps
-    # (rounds only mark the validations; the data stream and schedule run over all steps)
-    lever = levers.lever_config("positive_nozoom_b4_8r_d4e1", 0).to_dict()
+    # the embedded default trains what the lever that decided it trained, validated alike
+    lever = levers.lever_config("d4e1_b2x1600_ww5", 0).to_dict()
     default = Config.for_dataset("synthetic_grasp").to_dict()
-    rounds = ("epochs", "max_steps_per_epoch")
-    assert lever["epochs"] * lever["max_steps_per_epoch"] == (
-        default["epochs"] * default["max_steps_per_epoch"]
-    )
-    differ = {k for k in default if k not in rounds and default[k] != lever[k]}
+    differ = {k for k in default if default[k] != lever[k]}
     assert differ == set(), {k: (default[k], lever[k]) for k in differ}

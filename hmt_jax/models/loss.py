@@ -11,6 +11,12 @@ Only a few percent of the pixels carry a grasp; under the plain mean the backgro
 cos = 1, sin = 0, width = 0 dominates those three maps, and on the procedural scenes the
 angle stayed at chance for the first ~300 steps (docs/results.md). The quality map keeps its
 plain mean: its background is what it must learn.
+
+``width_weight`` (ours, 5 in the embedded default, 1 elsewhere) multiplies the width map's
+terms in the sum. Width targets are openings / 150, so their errors are small numbers in the
+quadratic part of the smooth L1 and pulled the shared layers far less than the angle's; with
+equal weights the predicted openings were the first failure cause (too wide by 1.6x median
+where they failed, docs/results.md). The logged terms stay unweighted.
 """
 
 from __future__ import annotations
@@ -64,7 +70,15 @@ def grasp_loss_terms(
     return terms
 
 
-def grasp_loss(pred: jax.Array, target: jax.Array, weighting: str = "mean") -> jax.Array:
-    """pred, target: (B, H, W, 4) -> scalar: the sum of :func:`grasp_loss_terms`."""
-    terms = grasp_loss_terms(pred, target, weighting)
-    return sum(terms.values())
+def total_loss(terms: dict[str, jax.Array], width_weight: float = 1.0) -> jax.Array:
+    """The sum of :func:`grasp_loss_terms`' terms, the width map's ("width", "width_pos")
+    multiplied by ``width_weight``."""
+    return sum(v * width_weight if k.startswith("width") else v for k, v in terms.items())
+
+
+def grasp_loss(
+    pred: jax.Array, target: jax.Array, weighting: str = "mean", width_weight: float = 1.0
+) -> jax.Array:
+    """pred, target: (B, H, W, 4) -> scalar: the sum of :func:`grasp_loss_terms`, the width
+    map's terms times ``width_weight`` (1: the reference's equal weights)."""
+    return total_loss(grasp_loss_terms(pred, target, weighting), width_weight)
