@@ -41,6 +41,7 @@ from tqdm.auto import tqdm
 from hmt_jax import cli
 from hmt_jax.config import (
     DATASET_DEFAULTS,
+    LOSS_WEIGHTINGS,
     LR_SCHEDULES,
     MODALITIES,
     PRESETS,
@@ -497,6 +498,9 @@ def parse_args(argv=None):
     p.add_argument("--eval-batch-size", type=int)
     p.add_argument("--lr", type=float)
     p.add_argument("--lr-schedule", choices=LR_SCHEDULES)
+    p.add_argument("--loss", choices=LOSS_WEIGHTINGS)
+    p.add_argument("--width-weight", type=float)
+    p.add_argument("--zoom", type=float, nargs=2, metavar=("LO", "HI"))
     p.add_argument("--seed", type=int)
     p.add_argument("--num-workers", type=int)
     p.add_argument("--workdir", help="default: runs/experiments/DATASET[-CONFIG]")

@@ -304,3 +304,22 @@ def test_two_row_table_end_to_end(tmp_path, capsys):
     assert ex.main(argv) == 0
     assert report.stat().st_mtime_ns == mtime
     assert (workdir / "components.md").read_text() == md
+
+
+def test_cli_loss_and_zoom_flags_reach_the_plan(tmp_path, monkeypatch, capsys):
+    # The embedded default's loss, width weight and zoom are ours: the flags that restore the
+    # paper's (or an older default's) reach every run of a table.
+    seen = {}
+    real = ex.make_plan
+
+    def spy(table, base, **kw):
+        seen["base"] = base
+        return real(table, base, **kw)
+
+    monkeypatch.setattr(ex, "make_plan", spy)
+    argv = ["baselines", "--loss", "mean", "--width-weight", "1", "--zoom", "0.5", "1"]
+    assert ex.main([*argv, "--dry-run", "--workdir", str(tmp_path)]) == 0
+    base = seen["base"]
+    assert (base.loss, base.width_weight, base.zoom) == ("mean", 1.0, (0.5, 1.0))
+    default = Config.for_dataset("synthetic_grasp")
+    assert (default.loss, default.width_weight, default.zoom) == ("positive", 5.0, (1.0, 1.0))
