@@ -1,8 +1,8 @@
 """The one configuration object of a training / evaluation run, with per-dataset presets.
 
 Run the embedded default (procedural RGB-D scenes, ``small`` model with ``EMBEDDED_HMT``'s
-cheaper SSM; no download; 82.5% validation grasp accuracy, 74.0% with ``--seed 1``, 13
-minutes on a 2-core CPU: docs/results.md)::
+cheaper SSM; no download; 82.5% validation grasp accuracy, 74.0% and 81.0% with ``--seed``
+1 and 2, 13 minutes on a 2-core CPU: docs/results.md)::
 
     python train.py
 
