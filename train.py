@@ -86,7 +86,8 @@ def parse_command(argv=None) -> tuple[Config, str, dict]:
     p.add_argument(
         "--width-weight",
         type=float,
-        help="multiplies the width map's loss terms (1: the paper protocols' equal weights)",
+        help="multiplies the width map's loss terms (1: the paper protocols' equal weights; "
+        "synthetic_grasp's default 5)",
     )
     p.add_argument(
         "--zoom",

@@ -54,7 +54,7 @@ LEVERS: dict[str, dict] = {
     "positive_nozoom_b4_ggcnn2": dict(**_B4, model="ggcnn2"),
     # what a cheaper step buys: d_state 4 and expand 1 make a small step 40% cheaper
     # (benchmarks/model_bench.py --breakdown), spent on more steps of the same batch; the
-    # embedded default trains exactly this (800 steps), validated every 160 steps
+    # default of 2026-12-18 trained exactly this (800 steps), validated every 160 steps
     "positive_nozoom_b4_8r_d4e1": dict(**_B4, epochs=8, d_state=4, ssm_expand=1),
     "positive_nozoom_b4_8r": dict(**_B4, epochs=8),
     # The default's recipe of before the width weight (python train.py of 2026-12-18: 5 rounds

@@ -306,7 +306,7 @@ def test_two_row_table_end_to_end(tmp_path, capsys):
     assert (workdir / "components.md").read_text() == md
 
 
-def test_cli_loss_and_zoom_flags_reach_the_plan(tmp_path, monkeypatch, capsys):
+def test_cli_loss_and_zoom_flags_reach_the_plan(tmp_path, monkeypatch):
     # The embedded default's loss, width weight and zoom are ours: the flags that restore the
     # paper's (or an older default's) reach every run of a table.
     seen = {}

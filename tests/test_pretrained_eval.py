@@ -185,7 +185,7 @@ def test_init_weights_fine_tunes_from_the_file(small_weights, smoke_dir, tmp_pat
 
     # The train step replaced by one that changes nothing (its compilation costs ~30 s on
     # two cores), so the run's checkpoint holds exactly the weights it started from.
-    def still(graphdef, loss="mean"):
+    def still(graphdef, loss="mean", width_weight=1.0):
         return lambda state, batch: (state, {"loss": jnp.float32(0.5), "finite": jnp.bool_(True)})
 
     monkeypatch.setattr(train_lib, "make_train_step", still)
