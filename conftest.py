@@ -13,13 +13,6 @@ os.environ.setdefault(
     "JAX_COMPILATION_CACHE_DIR", str(Path(tempfile.gettempdir()) / "hmt_jax_test_jit_cache")
 )
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
-# Tests run each program for a few steps, so LLVM's optimisation passes cost far more than
-# they save: at level 0 the tiny HMT train step compiles in about half the time. The flag
-# goes into the environment, so the subprocesses the tests start compile the same programs.
-if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
-    ).strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

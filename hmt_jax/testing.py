@@ -30,7 +30,7 @@ def two_cpu_devices_env() -> dict:
     when jax starts, so multi-device checks run in a child process)."""
     return {
         **os.environ,
-        "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2",
+        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
         "JAX_PLATFORMS": "cpu",
     }
 

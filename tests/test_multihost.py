@@ -42,14 +42,8 @@ def _free_port() -> int:
 
 
 def _env(**extra) -> dict:
-    # One device per process: drop a forced device count, keep the other XLA flags (the
-    # reference run in two_cpu_devices_env compiles with them too).
-    flags = [
-        f
-        for f in os.environ.get("XLA_FLAGS", "").split()
-        if not f.startswith("--xla_force_host_platform_device_count")
-    ]
-    return {**os.environ, "XLA_FLAGS": " ".join(flags), "JAX_PLATFORMS": "cpu", **extra}
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS",)}
+    return {**env, "JAX_PLATFORMS": "cpu", **extra}
 
 
 @pytest.fixture(scope="module")
