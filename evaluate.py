@@ -18,7 +18,7 @@ import argparse
 import sys
 
 from hmt_jax import cli
-from hmt_jax.config import DATASET_DEFAULTS, IOU_MODES, SPLITS
+from hmt_jax.config import DATASET_DEFAULTS, IOU_MODES, RANKINGS, SPLITS
 
 
 def main(argv=None) -> int:
@@ -50,6 +50,11 @@ def main(argv=None) -> int:
     p.add_argument(
         "--width-scale", type=float, help="opening px = width output x this (trained with; 150)"
     )
+    p.add_argument(
+        "--rank",
+        choices=RANKINGS,
+        help="what the top-k peaks rank (default: the run's; quality for --weights)",
+    )
     args = p.parse_args(argv)
     if args.weights is None and (args.model or args.protocol != "default" or args.subset != "val"):
         p.error("--model, --protocol and --subset apply to --weights")
@@ -65,6 +70,7 @@ def main(argv=None) -> int:
         "num_grasps": args.num_grasps,
         "iou_mode": args.iou_mode,
         "width_scale": args.width_scale,
+        "rank": args.rank,
     }
     if args.weights:
         report = _evaluate_weights(p, args, overrides)

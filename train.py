@@ -27,6 +27,8 @@ from hmt_jax.config import (
     MODALITIES,
     MODELS,
     PRESETS,
+    QUALITY_TARGETS,
+    RANKINGS,
     SCAN_IMPLS,
     SPLITS,
     Config,
@@ -88,6 +90,19 @@ def parse_command(argv=None) -> tuple[Config, str, dict]:
         type=float,
         help="multiplies the width map's loss terms (1: the paper protocols' equal weights; "
         "synthetic_grasp's default 5)",
+    )
+    p.add_argument(
+        "--rank",
+        choices=RANKINGS,
+        help="what the top-k peaks rank: quality (the paper protocols') or slack (quality x "
+        "(1 - opening / width scale), synthetic_grasp's default); validation, evaluation and "
+        "the exports rank alike",
+    )
+    p.add_argument(
+        "--quality-target",
+        choices=QUALITY_TARGETS,
+        help="the quality map on grasp pixels: binary (1, the paper protocols') or opening "
+        "(1 - opening / width scale, synthetic_grasp's default)",
     )
     p.add_argument(
         "--zoom",

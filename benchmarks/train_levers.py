@@ -43,6 +43,7 @@ BASE = dict(
 _P = dict(loss="positive", zoom=(1.0, 1.0))  # the two changes of the first diagnosis
 _B4 = dict(**_P, batch_size=4, max_steps_per_epoch=100)  # the same images in twice the steps
 _D4E1 = dict(_B4, epochs=5, max_steps_per_epoch=160, d_state=4, ssm_expand=1)
+_WW5 = dict(_D4E1, batch_size=2, max_steps_per_epoch=320, width_weight=5.0)
 LEVERS: dict[str, dict] = {
     "reference": {},
     "positive": dict(loss="positive"),
@@ -59,11 +60,17 @@ LEVERS: dict[str, dict] = {
     "positive_nozoom_b4_8r": dict(**_B4, epochs=8),
     # The default's recipe of before the width weight (python train.py of 2026-12-18: 5 rounds
     # of 160 steps of 4, the cheaper SSM), then what a heavier width loss and smaller steps do
-    # to it; the embedded default trains "d4e1_b2x1600_ww5" exactly
+    # to it; then 12 rounds of it, its quality target drawn from the openings, and its peaks
+    # ranked by quality x slack (the embedded default's "d4e1_b2x1600_ww5_slack" exactly)
     "d4e1_b4x800": _D4E1,
     "d4e1_b4x800_ww5": dict(_D4E1, width_weight=5.0),
     "d4e1_b2x1200_ww5": dict(_D4E1, batch_size=2, max_steps_per_epoch=240, width_weight=5.0),
-    "d4e1_b2x1600_ww5": dict(_D4E1, batch_size=2, max_steps_per_epoch=320, width_weight=5.0),
+    "d4e1_b2x1600_ww5": _WW5,
+    "d4e1_b2x1600_ww5_12r": dict(_WW5, epochs=12),
+    "d4e1_b2x1600_ww5_qopen": dict(_WW5, quality_target="opening"),
+    "d4e1_b2x1600_ww5_qopen_12r": dict(_WW5, quality_target="opening", epochs=12),
+    "d4e1_b2x1600_ww5_slack": dict(_WW5, rank="slack"),
+    "d4e1_b2x1600_ww5_slack_12r": dict(_WW5, rank="slack", epochs=12),
     "positive_nozoom_b4_grconvnet": dict(**_B4, model="grconvnet"),
     "positive_nozoom_12r": dict(**_P, epochs=12),
     "positive_zoom75_12r": dict(loss="positive", zoom=(0.75, 1.0), epochs=12),

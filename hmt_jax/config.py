@@ -1,8 +1,8 @@
 """The one configuration object of a training / evaluation run, with per-dataset presets.
 
 Run the embedded default (procedural RGB-D scenes, ``small`` model with ``EMBEDDED_HMT``'s
-cheaper SSM; no download; 82.5% validation grasp accuracy, 74.0% and 81.0% with ``--seed``
-1 and 2, 13 minutes on a 2-core CPU: docs/results.md)::
+cheaper SSM, peaks ranked by quality x slack; no download; 87.0% validation grasp accuracy,
+86.5% and 86.0% with ``--seed`` 1 and 2, 11 minutes on a 2-core CPU: docs/results.md)::
 
     python train.py
 
@@ -35,6 +35,7 @@ _EMBEDDED = dict(
     max_steps_per_epoch=320,
     loss="positive",
     width_weight=5.0,
+    rank="slack",
     zoom=(1.0, 1.0),
     folds=1,
     val_fraction=0.1,
@@ -50,14 +51,18 @@ DATASET_DEFAULTS: dict[str, dict[str, Any]] = {
     # (plain mean loss, zoom augmentation, here with batch 8): the positive-pixel means of the
     # angle and width maps (the plain mean left the angle unlearnt), the width map's terms
     # weighted 5x (its errors were the first failure cause), no zoom (it biased the openings),
-    # steps of a quarter of the batch, and the steps a cheaper SSM buys (measured gains:
+    # steps of a quarter of the batch, the steps a cheaper SSM buys, and the detector's peaks
+    # ranked by quality x slack (ranked by quality, the top-1 drifted onto the widest grasps,
+    # the metric's least tolerant, and longer runs ended lower) (measured gains:
     # docs/results.md, "Training levers"). --max-steps-per-epoch 0: full epochs.
     "synthetic_grasp": _EMBEDDED,
     # Physics-labelled benchmark scenes (data/sim_grasp): the synthetic set's settings, so the
-    # two train alike; --split object keeps each object (isolated) or object pool (clutter)
-    # on one side.
-    "sim_grasp": _EMBEDDED,
+    # two train alike, except the ranking: "slack" was measured on the synthetic set only (the
+    # sim_grasp results in docs/results.md rank by quality); --split object keeps each object
+    # (isolated) or object pool (clutter) on one side.
+    "sim_grasp": dict(_EMBEDDED, rank="quality"),
 }
+EMBEDDED_DATASETS = ("synthetic_grasp", "sim_grasp")
 
 # HMT's SSM sizes in Config (None: the preset's); they apply to --model hmt only.
 SSM_FIELDS = ("d_state", "ssm_expand")
@@ -81,6 +86,13 @@ IOU_MODES = ("raster", "polygon")
 LR_SCHEDULES = ("constant", "cosine")
 # hmt_jax.models.loss.LOSS_WEIGHTINGS: "mean" (the paper's), "positive" (ours, see loss.py).
 LOSS_WEIGHTINGS = ("mean", "positive")
+# How a grasp's pixels are drawn in the quality target (hmt_jax.grasp.targets): "binary" (1, the
+# reference's) or "opening" (ours: 1 - opening / width_scale, falling to 0 at the gripper's
+# maximum).
+QUALITY_TARGETS = ("binary", "opening")
+# What the detector's peaks rank (hmt_jax.grasp.postprocess.ranked): "quality" (the network's
+# quality map, the reference's) or "slack" (ours: quality x (1 - opening / width_scale)).
+RANKINGS = ("quality", "slack")
 # The network's width output is the gripper opening / WIDTH_SCALE px (targets clip the opening
 # to [0, WIDTH_SCALE] first): 150, as the reference's post-processing (its released GR-ConvNets
 # trained with 112). The default of Config.width_scale and of every width_scale argument.
@@ -143,6 +155,9 @@ class Config:
     # Multiplies the width map's loss terms ("width" and, with --loss positive, "width_pos");
     # 1: the paper's equal weights (hmt_jax.models.loss).
     width_weight: float = 1.0
+    # The quality target on a grasp's pixels: "binary" (1, the paper protocols') or "opening"
+    # (1 - opening / width_scale, the embedded default's; hmt_jax.grasp.targets).
+    quality_target: str = "binary"
     seed: int = 0
     max_steps_per_epoch: int | None = None  # truncate epochs (quick checks and tests).
     max_consecutive_nonfinite: int = 20  # this many skipped steps in a row stop the run.
@@ -153,6 +168,10 @@ class Config:
     iou_threshold: float = 0.25
     # The network's width output is opening / width_scale px (see WIDTH_SCALE).
     width_scale: float = WIDTH_SCALE
+    # What the top-k peaks rank: "quality" (the paper protocols', GR-ConvNet's) or "slack"
+    # (quality x (1 - opening / width_scale), the embedded default's; hmt_jax.grasp.postprocess).
+    # Validation, evaluate.py, the exports and the predictor all rank alike.
+    rank: str = "quality"
     # Checkpoints.
     checkpoint_every_steps: int = 0  # 0: at the end of every epoch only.
     keep_checkpoints: int = 3
@@ -188,6 +207,10 @@ class Config:
             bad("lr_schedule", self.lr_schedule, LR_SCHEDULES)
         if self.loss not in LOSS_WEIGHTINGS:
             bad("loss", self.loss, LOSS_WEIGHTINGS)
+        if self.quality_target not in QUALITY_TARGETS:
+            bad("quality_target", self.quality_target, QUALITY_TARGETS)
+        if self.rank not in RANKINGS:
+            bad("rank", self.rank, RANKINGS)
         if self.zoom is not None:
             zoom = tuple(float(z) for z in self.zoom)
             if len(zoom) != 2 or not 0.0 < zoom[0] <= zoom[1] <= 1.0:
@@ -269,7 +292,7 @@ class Config:
             if overrides.get(f) is not None and values.get("model", "hmt") != "hmt":
                 flag = "--" + f.replace("_", "-")
                 raise ValueError(f"{flag}: applies to --model hmt only, not {values['model']!r}")
-        embedded = DATASET_DEFAULTS[dataset] is _EMBEDDED
+        embedded = dataset in EMBEDDED_DATASETS
         if (
             embedded
             and values.get("model", "hmt") == "hmt"

@@ -15,7 +15,13 @@ validation scenes) and ``loss_terms.png`` (every loss term per round, from the r
 * ``on_object``: how often the top-1 centre lies on an object (datasets with a ``mask``);
 * ``positive_pixels``: at the target's grasp pixels, the fraction whose predicted angle is
   within 30 degrees of the target's, the median angle error, and the median ratio of the
-  predicted to the target opening.
+  predicted to the target opening;
+* ``top1_opening``: the labelled opening of the grasp nearest each top-1 centre, its median
+  and the accuracy per band of it (:data:`OPENING_BANDS` px): which grasps the top-1 picks.
+  Wide openings leave the rectangle metric the least tolerance (its jaw is half the opening);
+* ``target_maps`` (validation only): the accuracy of the split's own target maps scored as
+  predictions, per quality drawing (``hmt_jax.grasp.targets.training_targets``): what
+  perfect maps of each drawing would reach.
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hmt_jax.config import WIDTH_SCALE
+from hmt_jax.config import QUALITY_TARGETS, WIDTH_SCALE
 from hmt_jax.grasp.geometry import angle_difference, grasp_to_points, points_to_grasp
 from hmt_jax.grasp.iou import rect_iou
 
@@ -42,6 +48,36 @@ CAUSES = (
     "angle and opening off",
     "position offset",
 )
+
+
+# Bands of the labelled opening (px) for ``top1_opening``: [0, 40), [40, 60), [60, 80), >= 80.
+OPENING_BANDS = (40.0, 60.0, 80.0)
+
+
+def nearest_label_opening(det: np.ndarray, gt_points: np.ndarray) -> float:
+    """det: (5,) ``[row, col, angle, length, width]``; gt_points (M, 4, 2) -> the opening (px)
+    of the label whose centre is nearest the detection's (NaN without a detection)."""
+    if np.isnan(det[0]) or not len(gt_points):
+        return float("nan")
+    centre, _, length, _ = points_to_grasp(np.asarray(gt_points, np.float64), integer_center=False)
+    return float(length[np.argmin(np.hypot(*(centre - np.asarray(det[:2], np.float64)).T))])
+
+
+def opening_bands(openings, success) -> dict:
+    """(N,) labelled openings at the top-1 (NaN: none) and (N,) success -> the median opening
+    and, per band of :data:`OPENING_BANDS`, the count and accuracy."""
+    openings, success = np.asarray(openings, np.float64), np.asarray(success, bool)
+    edges = (0.0, *OPENING_BANDS, np.inf)
+    bands = {}
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        name = f">= {lo:g}" if np.isinf(hi) else f"{lo:g}-{hi:g}"
+        m = (openings >= lo) & (openings < hi)
+        bands[name] = {
+            "count": int(m.sum()),
+            "accuracy": float(success[m].mean()) if m.any() else None,
+        }
+    known = openings[~np.isnan(openings)]
+    return {"median_px": float(np.median(known)) if known.size else None, "bands": bands}
 
 
 def failure_cause(
@@ -91,7 +127,7 @@ def positive_pixel_errors(
 ) -> dict:
     """angle, width (N, H, W) post-processed maps (rad, px); target (N, H, W, 4) training
     targets -> angle and opening errors over the target's grasp pixels."""
-    pos = target[..., 0] > 0.5
+    pos = target[..., 0] > 0
     if not pos.any():
         return {"pixels": 0}
     t_angle = 0.5 * np.arctan2(target[..., 2], target[..., 1])
@@ -111,7 +147,7 @@ def _target_figure(rgb, target, width_scale=WIDTH_SCALE) -> np.ndarray:
     from hmt_jax.figures import grasp_figure
 
     angle = 0.5 * np.arctan2(target[..., 2], target[..., 1])
-    angle = np.where(target[..., 0] > 0.5, angle, np.nan)
+    angle = np.where(target[..., 0] > 0, angle, np.nan)
     return grasp_figure(
         rgb,
         target[..., 0],
@@ -146,9 +182,20 @@ def _masks_for(task, indices, source=None) -> dict[int, np.ndarray] | None:
     return out
 
 
-def diagnose_split(fwd, task, *, figures: int = 0, out_dir: Path | None = None, name="val"):
+def diagnose_split(
+    fwd,
+    task,
+    *,
+    figures: int = 0,
+    out_dir: Path | None = None,
+    name="val",
+    target_maps: bool = False,
+    rank: str = "quality",
+):
     """Scores ``task``'s validation split with ``fwd`` (image batch -> (B, H, W, 4)) and
-    classifies every result; -> (summary dict, figure paths)."""
+    classifies every result, its peaks ranking ``rank`` (``Config.rank``); ``target_maps``:
+    also scores the split's own target maps (ranked by quality), per quality drawing.
+    -> (summary dict, figure paths)."""
     from hmt_jax.evaluation import maps_from_prediction, score_predictions
     from hmt_jax.figures import batch_grasp_figure, save_png
     from hmt_jax.grasp.targets import training_targets
@@ -156,22 +203,34 @@ def diagnose_split(fwd, task, *, figures: int = 0, out_dir: Path | None = None, 
     causes = dict.fromkeys(CAUSES, 0)
     near_miss, on_object, with_mask, count = 0, 0, 0, 0
     angles, widths, targets, paths = [], [], [], []
+    openings, successes = [], []
+    target_hits = dict.fromkeys(QUALITY_TARGETS, 0)
     for batch in task.eval_batches():
         pred = np.asarray(fwd(batch["image"]))
         valid = np.asarray(batch["valid"])
         success, max_iou, det = score_predictions(
-            pred, batch["gt_points"], batch["gt_count"], num_grasps=1
+            pred, batch["gt_points"], batch["gt_count"], num_grasps=1, rank=rank
         )
-        q, angle, width = maps_from_prediction(pred)
+        q, angle, width = maps_from_prediction(pred, rank=rank)
         masks = _masks_for(task, batch["index"][valid])
         for i in np.flatnonzero(valid):
             n = int(batch["gt_count"][i])
             gt = batch["gt_points"][i][:n]
-            target = training_targets(gt, n, pred.shape[1:3])
+            target = training_targets(
+                gt, n, pred.shape[1:3], quality=getattr(task, "quality_target", "binary")
+            )
+            for quality in target_hits if target_maps else ():
+                perfect = training_targets(gt, n, pred.shape[1:3], quality=quality)
+                hit, _, _ = score_predictions(
+                    perfect[None], batch["gt_points"][i : i + 1], batch["gt_count"][i : i + 1]
+                )
+                target_hits[quality] += int(hit[0])
             angles.append(angle[i])
             widths.append(width[i])
             targets.append(target)
             d = det[i, 0]
+            openings.append(nearest_label_opening(d, gt))
+            successes.append(bool(success[i]))
             on = None
             if masks is not None and not np.isnan(d[0]):
                 mask = masks[int(batch["index"][i])]
@@ -197,7 +256,10 @@ def diagnose_split(fwd, task, *, figures: int = 0, out_dir: Path | None = None, 
         "positive_pixels": positive_pixel_errors(
             np.stack(angles), np.stack(widths), np.stack(targets)
         ),
+        "top1_opening": opening_bands(openings, successes),
     }
+    if target_maps:
+        summary["target_maps"] = {k: v / max(count, 1) for k, v in target_hits.items()}
     return summary, paths
 
 
@@ -243,13 +305,15 @@ def diagnose(
         return jit_fwd(model, x)
 
     report = {"checkpoint": str(ckpt), "config": config.to_dict()}
-    report["val"], val_figs = diagnose_split(fwd, task, figures=figures, out_dir=out_dir)
+    report["val"], val_figs = diagnose_split(
+        fwd, task, figures=figures, out_dir=out_dir, target_maps=True, rank=config.rank
+    )
     if train_examples:
         source = task.source if task.train_source is None else task.train_source
         train_task = dataclasses.replace(
             task, source=source, val_indices=task.train_indices[:train_examples]
         )
-        report["train"], _ = diagnose_split(fwd, train_task, name="train")
+        report["train"], _ = diagnose_split(fwd, train_task, name="train", rank=config.rank)
     report["figures"] = val_figs
     metrics_path = run / "metrics.jsonl"
     if metrics_path.exists():
@@ -281,6 +345,17 @@ def _print(report: dict) -> None:
                 f"median angle error {p['angle_error_median_deg']:.1f} deg, "
                 f"opening predicted/labelled {p['opening_ratio_median']:.2f}"
             )
+        o = r["top1_opening"]
+        if o["median_px"] is not None:
+            bands = ", ".join(
+                f"{k} px: {b['count']}"
+                + (f" ({100 * b['accuracy']:.0f}%)" if b["accuracy"] is not None else "")
+                for k, b in o["bands"].items()
+            )
+            print(f"  labelled opening at the top-1: median {o['median_px']:.0f} px; {bands}")
+        if "target_maps" in r:
+            maps = ", ".join(f"{k} {100 * v:.1f}%" for k, v in r["target_maps"].items())
+            print(f"  the split's own target maps scored as predictions: {maps}")
 
 
 def main(argv=None) -> int:

@@ -56,7 +56,7 @@ def _figures(model, config, data, n: int, out_dir: Path) -> list[str]:
     fwd = nnx.jit(lambda m, x: m(x))
     for batch in data.eval_batches(pad_to_multiple=config.eval_batch_size):
         pred = np.asarray(fwd(model, batch["image"]))
-        q, angle, width = maps_from_prediction(pred, config.width_scale)
+        q, angle, width = maps_from_prediction(pred, config.width_scale, config.rank)
         from hmt_jax.grasp.postprocess import detect_grasps
 
         det = detect_grasps(q, angle, width, num_peaks=config.num_grasps)

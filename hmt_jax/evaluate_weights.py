@@ -61,6 +61,7 @@ def _reference_data(config: Config, subset: str, overrides: dict):
         "--num-grasps": (overrides.get("num_grasps"), (None, 1), "top-1"),
         "--iou-mode": (overrides.get("iou_mode"), (None, "raster"), "raster IoU"),
         "--width-scale": (overrides.get("width_scale"), (None, WIDTH_SCALE), "width x 150"),
+        "--rank": (overrides.get("rank"), (None, "quality"), "quality ranking"),
     }
     for flag, (value, allowed, what) in wrong.items():
         if value not in allowed:

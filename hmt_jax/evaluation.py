@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 from hmt_jax.grasp.match import match_grasps
-from hmt_jax.grasp.postprocess import WIDTH_SCALE, post_process
+from hmt_jax.grasp.postprocess import WIDTH_SCALE, post_process, ranked
 from hmt_jax.grasp_jax import detect_grasps_exact
 
 
@@ -49,10 +49,12 @@ class EvalResult:
 
 
 def maps_from_prediction(
-    pred: np.ndarray, width_scale: float = WIDTH_SCALE
+    pred: np.ndarray, width_scale: float = WIDTH_SCALE, rank: str = "quality"
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """pred: (B, H, W, 4) network output [pos, cos, sin, width] -> smoothed q, angle, width."""
-    raw = np.moveaxis(np.asarray(pred, np.float32), -1, 1)  # (B, 4, H, W)
+    """pred: (B, H, W, 4) network output [pos, cos, sin, width] -> smoothed q (of the map the
+    peaks rank, ``rank``), angle, width."""
+    pred = ranked(np.asarray(pred, np.float32), rank)
+    raw = np.moveaxis(pred, -1, 1)  # (B, 4, H, W)
     return post_process(raw, width_scale)
 
 
@@ -65,13 +67,17 @@ def score_predictions(
     iou_mode: str = "raster",
     iou_threshold: float = 0.25,
     width_scale: float = WIDTH_SCALE,
+    rank: str = "quality",
 ):
     """pred (B, H, W, 4), gt_points (B, M, 4, 2), gt_count (B,) -> (success, max_iou, grasps).
 
-    ``width_scale``: gripper opening in px = width output x this (the reference's 150)."""
+    ``width_scale``: gripper opening in px = width output x this (the reference's 150);
+    ``rank``: what the peaks rank (``hmt_jax.grasp.postprocess.ranked``; the reference's
+    "quality")."""
     # Equal to post_process + detect_grasps of the reference, computed without smoothing the
     # whole angle and width maps (docs/evaluation.md, "Fast evaluation").
-    raw = np.moveaxis(np.asarray(pred, np.float32), -1, 1)  # (B, 4, H, W)
+    pred = ranked(np.asarray(pred, np.float32), rank)
+    raw = np.moveaxis(pred, -1, 1)  # (B, 4, H, W)
     grasps = detect_grasps_exact(raw, num_grasps, width_scale=width_scale)  # (B, k, 5)
     det_count = np.sum(~np.isnan(grasps[..., 0]), axis=-1)
     max_iou, success = match_grasps(
@@ -89,6 +95,7 @@ def evaluate_batches(
     iou_threshold: float = 0.25,
     progress=None,
     width_scale: float = WIDTH_SCALE,
+    rank: str = "quality",
 ) -> EvalResult:
     """Runs ``predict_fn`` (image batch -> (B, H, W, 4)) over eval batches and scores them.
 
@@ -112,6 +119,7 @@ def evaluate_batches(
             iou_mode=iou_mode,
             iou_threshold=iou_threshold,
             width_scale=width_scale,
+            rank=rank,
         )
         succ.append(s)
         ious.append(m)
@@ -134,7 +142,7 @@ def evaluate_batches(
 
 def evaluate_config(predict_fn, batches: Iterable[dict], config, progress=None) -> EvalResult:
     """:func:`evaluate_batches` with the protocol settings of ``config`` (a
-    ``hmt_jax.config.Config``: num_grasps, iou_mode, iou_threshold, width_scale)."""
+    ``hmt_jax.config.Config``: num_grasps, iou_mode, iou_threshold, width_scale, rank)."""
     return evaluate_batches(
         predict_fn,
         batches,
@@ -143,6 +151,7 @@ def evaluate_config(predict_fn, batches: Iterable[dict], config, progress=None) 
         iou_threshold=config.iou_threshold,
         progress=progress,
         width_scale=config.width_scale,
+        rank=getattr(config, "rank", "quality"),
     )
 
 
@@ -154,6 +163,7 @@ def protocol_summary(config) -> dict:
         "iou_threshold": config.iou_threshold,
         "angle_threshold_deg": 30,
         "width_scale": config.width_scale,
+        "rank": getattr(config, "rank", "quality"),
     }
 
 

@@ -45,6 +45,8 @@ from hmt_jax.config import (
     LR_SCHEDULES,
     MODALITIES,
     PRESETS,
+    QUALITY_TARGETS,
+    RANKINGS,
     SPLITS,
     SSM_FIELDS,
     Config,
@@ -500,6 +502,8 @@ def parse_args(argv=None):
     p.add_argument("--lr-schedule", choices=LR_SCHEDULES)
     p.add_argument("--loss", choices=LOSS_WEIGHTINGS)
     p.add_argument("--width-weight", type=float)
+    p.add_argument("--quality-target", choices=QUALITY_TARGETS)
+    p.add_argument("--rank", choices=RANKINGS)
     p.add_argument("--zoom", type=float, nargs=2, metavar=("LO", "HI"))
     p.add_argument("--seed", type=int)
     p.add_argument("--num-workers", type=int)

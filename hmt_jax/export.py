@@ -101,7 +101,8 @@ def export_model(
         meta_scan["native_kernel_abi"] = scan_native.KERNEL_ABI
     model.eval()
     width_scale = getattr(config, "width_scale", WIDTH_SCALE)
-    fn = jax.jit(inference_fn(model, num_grasps, scan_impl=impl, width_scale=width_scale))
+    rank = getattr(config, "rank", "quality")
+    fn = jax.jit(inference_fn(model, num_grasps, impl, width_scale, rank))
     (b,) = jax.export.symbolic_shape("b")
     spec = jax.ShapeDtypeStruct(
         (b, config.image_size, config.image_size, config.in_channels), jnp.float32

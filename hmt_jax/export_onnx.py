@@ -124,7 +124,8 @@ def convert(model, config, num_grasps: int = 1, batch: int = 1, scan_impl=DEFAUL
         raise ValueError(f"batch must be >= 1, got {batch}")
     model.eval()
     width_scale = getattr(config, "width_scale", WIDTH_SCALE)
-    infer = inference_fn(model, num_grasps, scan_impl=scan_impl, width_scale=width_scale)
+    rank = getattr(config, "rank", "quality")
+    infer = inference_fn(model, num_grasps, scan_impl, width_scale, rank)
 
     def fn(image):
         out = infer(image)

@@ -10,7 +10,7 @@ imported only when ``inference_fn`` is called, so importing this costs nothing.
 
 from __future__ import annotations
 
-from hmt_jax.config import WIDTH_SCALE
+from hmt_jax.config import RANKINGS, WIDTH_SCALE
 
 FORMAT_VERSION = 1
 
@@ -28,12 +28,17 @@ def normalisation_info(modality: str) -> dict:
 
 
 def inference_fn(
-    model, num_grasps: int = 1, scan_impl: str | None = None, width_scale: float = WIDTH_SCALE
+    model,
+    num_grasps: int = 1,
+    scan_impl: str | None = None,
+    width_scale: float = WIDTH_SCALE,
+    rank: str = "quality",
 ):
     """model (eval mode) -> pure function image -> dict of maps and grasps (see module doc).
 
     ``width_scale``: the factor the network's width output is multiplied by to give the
-    opening in px (``Config.width_scale``: the scale it was trained with).
+    opening in px (``Config.width_scale``: the scale it was trained with). ``rank``: what the
+    peaks rank (``Config.rank``; ``hmt_jax.grasp.postprocess.ranked``); "q" is that map.
 
     ``scan_impl`` (a ``hmt_jax.ops.IMPLS`` name) replaces the model's selective-scan
     implementation in the traced copy only; every impl computes the same recurrence, and the
@@ -42,7 +47,10 @@ def inference_fn(
     from flax import nnx
 
     from hmt_jax import grasp_jax
+    from hmt_jax.grasp.postprocess import ranked
 
+    if rank not in RANKINGS:  # at construction, not at the first trace
+        raise ValueError(f"rank {rank!r}: choose from {RANKINGS}")
     graphdef, state = nnx.split(model)
 
     def infer(image):
@@ -51,7 +59,7 @@ def inference_fn(
             for _, module in nnx.iter_modules(m):
                 if hasattr(module, "scan_impl"):
                     module.scan_impl = scan_impl
-        pred = m(image)  # (B, S, S, 4)
+        pred = ranked(m(image), rank)  # (B, S, S, 4)
         q, angle, width = grasp_jax.post_process(pred, width_scale)
         grasps = grasp_jax.detect_grasps(q, angle, width, num_peaks=num_grasps)
         return {
@@ -78,6 +86,7 @@ def model_meta(config, num_grasps: int, batch: str) -> dict:
         "model": config.model,
         "preset": config.preset,
         "width_scale": getattr(config, "width_scale", WIDTH_SCALE),
+        "rank": getattr(config, "rank", "quality"),
         "normalisation": normalisation_info(config.modality),
         "outputs": {
             "q": f"({batch},S,S)",

@@ -203,7 +203,8 @@ class GraspPredictor:
 
         from hmt_jax.inference import inference_fn, normalisation_info
 
-        fn = jax.jit(inference_fn(net, num_grasps, width_scale=config.width_scale))
+        rank = getattr(config, "rank", "quality")
+        fn = jax.jit(inference_fn(net, num_grasps, width_scale=config.width_scale, rank=rank))
         meta = {
             "image_size": config.image_size,
             "in_channels": config.in_channels,
@@ -211,6 +212,7 @@ class GraspPredictor:
             "num_grasps": num_grasps,
             "normalisation": normalisation_info(config.modality),
             "width_scale": config.width_scale,
+            "rank": rank,
             **extra_meta,
         }
         return cls(lambda x: {k: np.asarray(v) for k, v in fn(x).items()}, meta)

@@ -255,6 +255,9 @@ def weights_config(arch: GRConvNetArch, **overrides):
         model="grconvnet", modality=modality, channel_size=arch.channel_size, dropout=arch.dropout
     )
     values.setdefault("image_size", 224)
+    # A released network's grasps rank as its reference ranks them, whatever the dataset's
+    # default (the embedded sets rank by slack: hmt_jax.config.Config.rank).
+    values.setdefault("rank", "quality")
     try:
         return Config.for_dataset(overrides.get("dataset") or "synthetic_grasp", **values)
     except ValueError as e:

@@ -219,3 +219,44 @@ def test_zoom_override_reaches_the_protocol(data_dir):
     n = int(ev["gt_count"][0])
     want = training_targets(ev["gt_points"][0][:n], n, (224, 224))
     np.testing.assert_array_equal(b["target"][0], want)
+
+
+def test_quality_target_reaches_the_train_targets(data_dir):
+    # Same seed, same scenes and augmentation: only the quality channel differs, by 1 - width.
+    binary = next(_task(data_dir).train_iterator(num_epochs=1, seed=0))
+    opening = next(_task(data_dir, quality_target="opening").train_iterator(num_epochs=1, seed=0))
+    np.testing.assert_array_equal(binary["index"], opening["index"])
+    pos, width = binary["target"][..., 0], binary["target"][..., 3]
+    np.testing.assert_array_equal(opening["target"][..., 1:], binary["target"][..., 1:])
+    # 1 - w is taken in float64 before the float32 cast: one float32 ulp at most (6e-8).
+    want = np.where(pos == 1, 1 - width, 0)
+    np.testing.assert_allclose(opening["target"][..., 0], want, rtol=0, atol=1e-7)
+    on = pos == 1
+    assert (opening["target"][..., 0][on] < 1).all() and (opening["target"][..., 0][on] > 0).all()
+
+
+def test_diagnosis_scores_the_target_maps_as_a_perfect_network_would(data_dir):
+    # A "network" that outputs each scene's own target maps: its accuracy must equal the
+    # diagnosis' score of those maps, for each quality drawing.
+    from hmt_jax.diagnose import diagnose_split
+    from hmt_jax.grasp.targets import training_targets
+
+    for quality in ("binary", "opening"):
+        task = _task(data_dir, quality_target=quality)
+        maps = []
+        for b in task.eval_batches():
+            n = b["gt_count"]
+            maps.append(
+                np.stack(
+                    [
+                        training_targets(p[:k], k, (224, 224), quality=quality)
+                        for p, k in zip(b["gt_points"], n, strict=True)
+                    ]
+                )
+            )
+        it = iter(maps)
+        summary, _ = diagnose_split(lambda x, it=it: next(it), task, target_maps=True)
+        assert summary["count"] == task.val_size
+        assert summary["accuracy"] == summary["target_maps"][quality] >= 0.8
+        # Below 1 only where the evaluator's smoothing (sigma 2) mixes neighbouring strips.
+        assert summary["positive_pixels"]["angle_within_30deg"] > 0.85

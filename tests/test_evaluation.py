@@ -5,6 +5,7 @@ from __future__ import annotations
 import types
 
 import numpy as np
+import pytest
 
 from hmt_jax import evaluation
 
@@ -46,3 +47,73 @@ def test_unpadded_batches_time_every_row(monkeypatch):
 
     result = evaluation.evaluate_batches(predict, _batches(2, size=4, valid=4))
     assert result.count == 8 and np.isclose(result.latency_ms, 10.0)
+
+
+def _two_grasp_scene():
+    """A 96 px scene with two labelled grasps at angle 0: a wide one (opening 60, quality 0.9)
+    and a narrow one (opening 20, quality 0.8), as a network output (1, 96, 96, 4)."""
+    from hmt_jax.grasp.geometry import grasp_to_points
+
+    pred = np.zeros((1, 96, 96, 4), np.float32)
+    pred[..., 1] = 1.0  # cos 2a = 1: angle 0 everywhere
+    pred[0, 20:40, 20:40, 0], pred[0, 20:40, 20:40, 3] = 0.9, 60 / 150
+    pred[0, 56:76, 56:76, 0], pred[0, 56:76, 56:76, 3] = 0.8, 20 / 150
+    centres = np.array([[30.0, 30.0], [66.0, 66.0]])
+    gt = grasp_to_points(centres, np.zeros(2), np.array([60.0, 20.0]), np.array([30.0, 10.0]))
+    return pred, gt[None].astype(np.float32), np.array([2])
+
+
+def test_slack_ranking_prefers_the_narrower_of_two_likely_grasps():
+    from hmt_jax.grasp.postprocess import ranked
+
+    pred, gt, count = _two_grasp_scene()
+    _, _, quality = evaluation.score_predictions(pred, gt, count)
+    _, _, slack = evaluation.score_predictions(pred, gt, count, rank="slack")
+    # (a peak anywhere on the plateau of its square: smoothing leaves its centre flat)
+    assert ((quality[0, 0, :2] >= 20) & (quality[0, 0, :2] < 40)).all()  # 0.9 beats 0.8 ...
+    assert ((slack[0, 0, :2] >= 56) & (slack[0, 0, :2] < 76)).all()  # 0.8 x 0.87 > 0.9 x 0.6
+    np.testing.assert_allclose(slack[0, 0, 3], 20.0, rtol=1e-5)  # its opening, unchanged
+    # The ranked map is quality x (1 - clip(width, 0, 1)); the other maps are untouched.
+    wide = pred.copy()
+    wide[0, 0, 0, 3] = 1.5  # beyond the maximum opening: no slack left, quality 0
+    r = ranked(wide, "slack")
+    np.testing.assert_allclose(r[..., 0], wide[..., 0] * (1 - np.clip(wide[..., 3], 0, 1)))
+    np.testing.assert_array_equal(r[..., 1:], wide[..., 1:])
+    assert r[0, 0, 0, 0] == 0 and r.dtype == np.float32
+    assert ranked(wide, "quality") is wide
+    q, _, _ = evaluation.maps_from_prediction(pred, rank="slack")
+    q0, _, _ = evaluation.maps_from_prediction(ranked(pred, "slack"))
+    np.testing.assert_array_equal(q, q0)
+
+
+def test_ranking_is_the_same_in_jax_and_in_the_exported_inference():
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from hmt_jax.grasp.postprocess import ranked
+    from hmt_jax.inference import inference_fn
+
+    pred, gt, count = _two_grasp_scene()
+    np.testing.assert_allclose(
+        np.asarray(jax.jit(lambda p: ranked(p, "slack"))(jnp.asarray(pred))),
+        ranked(pred, "slack"),
+        rtol=1e-6,
+    )
+
+    class Fixed(nnx.Module):  # a "network" whose output is the scene's maps
+        def __init__(self, out):
+            self.out = nnx.Variable(jnp.asarray(out))
+
+        def __call__(self, x):
+            return self.out.value + 0.0 * x[..., :1]
+
+    image = np.zeros((1, 96, 96, 4), np.float32)
+    for rank in ("quality", "slack"):
+        got = jax.jit(inference_fn(Fixed(pred), 1, rank=rank))(image)["grasps"]
+        _, _, want = evaluation.score_predictions(pred, gt, count, rank=rank)
+        np.testing.assert_allclose(np.asarray(got)[0, 0, :2], want[0, 0, :2], atol=1e-4)
+    with pytest.raises(ValueError, match="rank 'width'"):
+        inference_fn(Fixed(pred), 1, rank="width")
+    with pytest.raises(ValueError, match="rank 'width'"):
+        ranked(pred, "width")

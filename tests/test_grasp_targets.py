@@ -99,3 +99,26 @@ def test_empty_sets_and_bad_count():
         draw_grasp_maps(np.zeros((1, 2, 4, 2)), 3, (8, 8))
     with pytest.raises(ValueError, match=r"\(\.\.\., M, 4, 2\)"):
         draw_grasp_maps(np.zeros((2, 4, 3)), 1, (8, 8))
+
+
+def test_opening_quality_target():
+    # Overlapping rectangles of different openings: each pixel takes its last rectangle's
+    # opening, and its quality is 1 - that opening / width_scale.
+    gt, count, maps = _fixture()
+    binary = training_targets(gt[:4], count[:4], (224, 224))
+    t = training_targets(gt[:4], count[:4], (224, 224), quality="opening")
+    np.testing.assert_array_equal(t[..., 1:], binary[..., 1:])
+    on = binary[..., 0] == 1
+    np.testing.assert_allclose(t[..., 0][on], 1 - binary[..., 3][on], atol=1e-7)
+    assert (t[..., 0][~on] == 0).all() and (t[..., 0][on] > 0).all() and (t[..., 0][on] < 1).all()
+    rng = np.random.default_rng(7)
+    pts = _random_sets(rng, 4, 10, 40, False)
+    count = np.array([0, 3, 10, 6])
+    for scale in (150.0, 20.0):  # 20: openings above it clip, and their quality is 0
+        fast = training_targets(pts, count, (40, 48), scale, quality="opening")
+        ref = training_targets_reference(pts, count, (40, 48), scale, quality="opening")
+        np.testing.assert_allclose(fast, ref, atol=1e-6)
+    assert (fast[..., 0] == 0).mean() > (ref[..., 3] == 0).mean()  # clipped grasps draw 0
+    for fn in (training_targets, training_targets_reference):
+        with pytest.raises(ValueError, match="quality target 'gaussian'"):
+            fn(pts, count, (40, 48), quality="gaussian")

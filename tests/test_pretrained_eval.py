@@ -134,6 +134,7 @@ def test_reference_protocol_refuses_what_it_is_not(pretrained, tmp_path, capsys)
         (["--manual-dir", str(tmp_path / "nope")], "Jacquard folder not found"),
         (["--manual-dir", str(empty), "--num-grasps", "3"], "--num-grasps 3: the reference"),
         (["--manual-dir", str(empty), "--width-scale", "112"], "--width-scale 112.0"),
+        (["--manual-dir", str(empty), "--rank", "slack"], "--rank slack: the reference"),
         ([], "give --manual-dir"),
     ]:
         with pytest.raises(SystemExit) as e:
@@ -163,6 +164,7 @@ def test_default_protocol_subset_all_and_width_scale(small_weights, smoke_dir, t
         "iou_threshold": 0.25,
         "angle_threshold_deg": 30,
         "width_scale": 150.0,
+        "rank": "quality",  # a weights file ranks as its reference, even on synthetic_grasp
     }
     assert len({p["name"] for p in r["per_image"]}) == 48
     val = evaluate_weights(

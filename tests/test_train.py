@@ -101,14 +101,18 @@ def test_train_resume_evaluate_export_predict(data_dir, tmp_path):
     assert ev["count"] == 12 and ev["folds"] == 1
     assert ev["latency"]["median_ms"] > 0 and ev["latency"]["device"].startswith("cpu")
     assert len(ev["figures"]) == 2 and all(Path(p).stat().st_size > 1000 for p in ev["figures"])
-    assert json.loads((tmp_path / "eval" / "eval_report.json").read_text())["count"] == 12
+    saved = json.loads((tmp_path / "eval" / "eval_report.json").read_text())
+    assert saved["count"] == 12 and saved["protocol"]["rank"] == "slack"  # the run's ranking
+    # The reference's ranking on the same run: the same images, scored by another peak order.
+    ref = evaluate(workdir, overrides={"rank": "quality"}, out_dir=tmp_path / "eval_quality")
+    assert ref["count"] == 12 and ref["protocol"]["rank"] == "quality"
 
     model, mcfg = load_model(workdir / "best")
     out_path = export_model(model, mcfg, tmp_path / "model.hmt", num_grasps=3, platforms=("cpu",))
     call, meta = load_exported(out_path)
-    assert meta["image_size"] == 64 and meta["in_channels"] == 4
+    assert meta["image_size"] == 64 and meta["in_channels"] == 4 and meta["rank"] == "slack"
     x = jax.random.normal(jax.random.key(0), (3, 64, 64, 4))
-    live = jax.jit(inference_fn(model, 3))(x)
+    live = jax.jit(inference_fn(model, 3, rank=mcfg.rank))(x)
     got = call(np.asarray(x))
     # Same program, same device: the deserialized export computes what the live model does.
     for k in ("q", "angle", "width"):
@@ -327,7 +331,9 @@ def test_positive_loss_run_writes_its_curve_and_a_diagnosis(data_dir, tmp_path):
     from hmt_jax.diagnose import CAUSES, diagnose
     from hmt_jax.train_lib import train_and_evaluate
 
-    cfg = _config(data_dir, loss="positive", zoom=(1.0, 1.0), train_scenes=8)
+    cfg = _config(
+        data_dir, loss="positive", zoom=(1.0, 1.0), train_scenes=8, quality_target="opening"
+    )
     workdir = tmp_path / "run"
     train_and_evaluate(cfg, workdir)
     record = json.loads((workdir / "metrics.jsonl").read_text().splitlines()[-1])
@@ -338,6 +344,10 @@ def test_positive_loss_run_writes_its_curve_and_a_diagnosis(data_dir, tmp_path):
     for split in ("val", "train"):
         assert set(d[split]["causes"]) == set(CAUSES)
         assert sum(d[split]["causes"].values()) == d[split]["count"]
+        detected = d[split]["count"] - d[split]["causes"]["no detection"]
+        assert sum(b["count"] for b in d[split]["top1_opening"]["bands"].values()) == detected
+    # Only validation's own target maps are scored (their values: test_data_pipeline.py).
+    assert set(d["val"]["target_maps"]) == {"binary", "opening"} and "target_maps" not in d["train"]
     assert (workdir / "diagnosis" / "diagnosis.json").exists()
     assert (workdir / "diagnosis" / "loss_terms.png").exists()
     fails = d["val"]["count"] - d["val"]["causes"]["success"]

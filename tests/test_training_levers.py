@@ -11,7 +11,13 @@ import numpy as np
 import pytest
 
 from hmt_jax.config import Config
-from hmt_jax.diagnose import CAUSES, failure_cause, positive_pixel_errors
+from hmt_jax.diagnose import (
+    CAUSES,
+    failure_cause,
+    nearest_label_opening,
+    opening_bands,
+    positive_pixel_errors,
+)
 from hmt_jax.figures import curves_figure, learning_curve_figure
 from hmt_jax.grasp.geometry import grasp_to_points
 from hmt_jax.models.loss import grasp_loss, grasp_loss_terms
@@ -56,6 +62,20 @@ def test_width_weight_scales_only_the_width_terms(weighting):
     np.testing.assert_allclose(weighted, plain + 3.0 * width, rtol=1e-6)
 
 
+def test_positive_weighting_counts_every_pixel_of_quality_above_zero():
+    # The "opening" quality target draws grasps below 0.5 (wide openings): still grasp pixels.
+    rng = np.random.default_rng(2)
+    pred = rng.normal(0, 1, (1, 6, 6, 4)).astype(np.float32)
+    target = rng.uniform(-1, 1, (1, 6, 6, 4)).astype(np.float32)
+    q = np.zeros((1, 6, 6), np.float32)
+    q[0, :2] = 0.2
+    q[0, 2, :3] = 0.9
+    target[..., 0] = q
+    terms = grasp_loss_terms(jnp.asarray(pred), jnp.asarray(target), "positive")
+    want = _smooth_l1(pred[..., 3] - target[..., 3])[q > 0].mean()
+    np.testing.assert_allclose(float(terms["width_pos"]), want, rtol=1e-5)
+
+
 def test_positive_weighting_without_grasp_pixels_is_the_plain_loss():
     pred = jnp.ones((1, 4, 4, 4))
     target = jnp.zeros((1, 4, 4, 4))
@@ -74,6 +94,8 @@ def test_positive_weighting_without_grasp_pixels_is_the_plain_loss():
         (dict(zoom=(0.5, 1.5)), "--zoom"),
         (dict(train_scenes=-1), "--train-scenes -1"),
         (dict(width_weight=0.0), "--width-weight 0.0"),
+        (dict(quality_target="gaussian"), "--quality-target 'gaussian'"),
+        (dict(rank="width"), "--rank 'width'"),
         (dict(dataset="cornell", train_scenes=10), "only for synthetic_grasp"),
     ],
 )
@@ -96,9 +118,11 @@ def test_the_embedded_default_uses_the_levers_and_the_paper_protocols_do_not():
 
     synthetic = Config.for_dataset("synthetic_grasp")
     assert synthetic.loss == "positive" and synthetic.zoom == (1.0, 1.0)
-    assert synthetic.width_weight == 5.0
+    assert synthetic.width_weight == 5.0 and synthetic.rank == "slack"
+    assert synthetic.quality_target == "binary"  # "opening" was measured and not kept
     assert (synthetic.d_state, synthetic.ssm_expand) == (4, 1) == tuple(EMBEDDED_HMT.values())
     assert Config.for_dataset("sim_grasp").d_state == 4  # trains like synthetic_grasp
+    assert Config.for_dataset("sim_grasp").rank == "quality"  # measured on synthetic only
     # the cheaper SSM belongs to the small HMT: other networks and presets keep their own
     for other in (dict(model="grconvnet"), dict(model="ggcnn2"), dict(preset="tiny")):
         cfg = Config.for_dataset("synthetic_grasp", **other)
@@ -108,6 +132,8 @@ def test_the_embedded_default_uses_the_levers_and_the_paper_protocols_do_not():
         paper = Config.for_dataset(name)
         # GR-ConvNet's loss and its loaders' zoom: the protocol's own range is used.
         assert paper.loss == "mean" and paper.zoom is None and paper.width_weight == 1.0
+        assert paper.quality_target == "binary"  # the reference's 1 on grasp pixels
+        assert paper.rank == "quality"  # the reference's peaks of the quality map
         assert PROTOCOLS[name].zoom == (0.5, 1.0)
         assert (paper.d_state, paper.ssm_expand) == (None, None)  # the paper's SSM
 
@@ -165,7 +191,20 @@ def test_every_lever_is_a_valid_config():
     with pytest.raises(ValueError, match="--levers 'nope'"):
         levers.lever_config("nope", 0)
     # the embedded default trains what the lever that decided it trained, validated alike
-    lever = levers.lever_config("d4e1_b2x1600_ww5", 0).to_dict()
+    lever = levers.lever_config("d4e1_b2x1600_ww5_slack", 0).to_dict()
     default = Config.for_dataset("synthetic_grasp").to_dict()
     differ = {k for k in default if default[k] != lever[k]}
     assert differ == set(), {k: (default[k], lever[k]) for k in differ}
+
+
+def test_top1_opening_bands():
+    gt = np.stack([_rect(20, 20, 0.0, 30.0, 10.0), _rect(60, 60, 0.0, 90.0, 20.0)])
+    assert nearest_label_opening(np.array([22.0, 18.0, 0, 40, 20]), gt) == pytest.approx(30.0)
+    assert nearest_label_opening(np.array([58.0, 61.0, 0, 40, 20]), gt) == pytest.approx(90.0)
+    assert np.isnan(nearest_label_opening(np.full(5, np.nan), gt))
+    r = opening_bands([30.0, 50.0, 55.0, 90.0, np.nan], [True, True, False, False, False])
+    assert r["median_px"] == pytest.approx(52.5)
+    assert r["bands"]["0-40"] == {"count": 1, "accuracy": 1.0}
+    assert r["bands"]["40-60"] == {"count": 2, "accuracy": 0.5}
+    assert r["bands"]["60-80"] == {"count": 0, "accuracy": None}
+    assert r["bands"][">= 80"] == {"count": 1, "accuracy": 0.0}

@@ -64,18 +64,25 @@ class TrainTransform(grain.transforms.RandomMap):
     """Decoded example -> {"image", "target"} with a random protocol rotation and zoom."""
 
     def __init__(
-        self, protocol: transforms.Protocol, modality: str, width_scale: float = WIDTH_SCALE
+        self,
+        protocol: transforms.Protocol,
+        modality: str,
+        width_scale: float = WIDTH_SCALE,
+        quality_target: str = "binary",
     ):
         self.protocol = protocol
         self.modality = modality
         self.width_scale = width_scale
+        self.quality_target = quality_target
 
     def random_map(self, element: dict, rng: np.random.Generator) -> dict:
         p = self.protocol
         k = int(rng.choice(p.rotations))
         z = float(rng.uniform(*p.zoom))
         rgb, depth, pts = transforms.apply(element, p, k, z)
-        target = training_targets(pts, len(pts), (p.size, p.size), width_scale=self.width_scale)
+        target = training_targets(
+            pts, len(pts), (p.size, p.size), self.width_scale, self.quality_target
+        )
         return {
             "image": transforms.network_input(rgb, depth, self.modality),
             "target": np.asarray(target, np.float32),
@@ -154,10 +161,12 @@ def train_dataset(
     num_threads: int | None = None,
     shard: tuple[int, int] = (0, 1),
     width_scale: float = WIDTH_SCALE,
+    quality_target: str = "binary",
 ) -> grain.IterDataset:
     """Shuffled (every epoch), augmented, batched train stream; ``num_epochs=None``: endless.
 
-    ``width_scale``: width targets are ``clip(opening, 0, s) / s`` (``training_targets``).
+    ``width_scale``: width targets are ``clip(opening, 0, s) / s``; ``quality_target``: how
+    a grasp's pixels are drawn in the quality map (both: ``training_targets``).
 
     ``num_workers > 0`` runs the decoding and augmentation in that many processes
     (``mp_prefetch``); its iterator state then records each worker's position.
@@ -179,7 +188,7 @@ def train_dataset(
         .seed(seed)
         .shuffle()
         .repeat(num_epochs)
-        .random_map(TrainTransform(protocol, modality, width_scale))
+        .random_map(TrainTransform(protocol, modality, width_scale, quality_target))
         .batch(batch_size // n, drop_remainder=True)
     )
     if n > 1:
@@ -224,6 +233,7 @@ class GraspTask:
     num_workers: int = 0
     num_threads: int | None = None
     width_scale: float = WIDTH_SCALE  # width targets: clip(opening, 0, s) / s
+    quality_target: str = "binary"  # hmt_jax.grasp.targets.training_targets' ``quality``
     split_report: dict = dataclasses.field(default_factory=dict)
     build_summary: dict = dataclasses.field(default_factory=dict)
     # Per record, from the build: "image_id", "object_id", "groups" (see builders.GraspBuilder).
@@ -257,6 +267,7 @@ class GraspTask:
             num_threads=self.num_threads,
             shard=parallel.process_shard() if shard is None else shard,
             width_scale=self.width_scale,
+            quality_target=self.quality_target,
         )
 
     def train_iterator(
@@ -330,6 +341,7 @@ TASK_FIELDS = (
     "eval_batch_size",
     "seed",
     "width_scale",
+    "quality_target",
 )
 
 
@@ -388,6 +400,7 @@ def make_task(config=None, *, workdir: str | Path | None = None, **overrides) ->
         eval_batch_size=cfg["eval_batch_size"],
         num_workers=cfg["num_workers"],
         width_scale=cfg["width_scale"],
+        quality_target=cfg["quality_target"],
         split_report=report,
         build_summary=builders.build_summary(builder),
         records={k: list(meta[k]) for k in ("image_id", "object_id", "groups")},

@@ -14,6 +14,11 @@ quality map is bit-identical to the reference's. Peaks follow skimage 0.26
 - candidates are ranked by value, ties in row-major order (a stable sort of the row-major list);
 - greedily, each candidate is kept unless within Chebyshev distance ``< min_distance`` of one
   already kept, until ``num_peaks`` are kept (skimage's ``ensure_spacing``).
+
+What the peaks rank (:func:`ranked`, ``Config.rank``): "quality", the reference's, is the
+network's quality map; "slack" (ours, the embedded default's) is that map times
+``1 - clip(width, 0, 1)``, the fraction of the gripper's maximum opening left unused, so that
+of two equally likely grasps the one needing the narrower opening comes first.
 """
 
 from __future__ import annotations
@@ -24,10 +29,26 @@ import numpy as np
 from scipy import ndimage
 
 # The reference's post_process multiplies the width output by 150 (hmt_jax.config).
-from hmt_jax.config import WIDTH_SCALE
+from hmt_jax.config import RANKINGS, WIDTH_SCALE
 
 MIN_DISTANCE = 20
 THRESHOLD_ABS = 0.2
+
+
+def ranked(pred, rank: str = "quality"):
+    """pred (..., 4) network ``[pos, cos, sin, width]`` (numpy or jax) -> the same with the
+    quality map the peaks rank: unchanged for "quality", times ``1 - clip(width, 0, 1)`` for
+    "slack" (module docstring)."""
+    if rank not in RANKINGS:
+        raise ValueError(f"rank {rank!r}: choose from {RANKINGS}")
+    if rank == "quality":
+        return pred
+    if isinstance(pred, np.ndarray):
+        xp = np
+    else:  # a jax array or tracer: jax is imported only where one is passed
+        import jax.numpy as xp
+    q = pred[..., :1] * (1.0 - xp.clip(pred[..., 3:4], 0.0, 1.0))
+    return xp.concatenate([q.astype(pred.dtype), pred[..., 1:]], axis=-1)
 
 
 @functools.cache

@@ -8,13 +8,22 @@ ones. The network learns ``[pos, cos 2a, sin 2a, width / 150]``, the width clipp
 first as one version of GR-ConvNet's ``grasp_data.py`` does (a later one divides by 112 at
 224 px while still evaluating x150; docs/evaluation.md). The background angle is 0, so its cos
 target is 1, as in the reference.
+
+``quality="opening"`` (ours, the embedded default's): a grasp's pixels get ``pos = 1 - w``
+instead of 1, ``w = clip(opening, 0, s) / s`` its width target, so the quality falls linearly
+with the opening, to 0 at the gripper's maximum ``s``. With every strip at 1, a longer-trained
+network fits the wide strips of wide objects best, the evaluator's smoothed peak then picks
+them, and wide grasps have the least slack (the hand nearly fully open; under the rectangle
+metric, whose jaw is half the opening, the least tolerance): perfect target maps score 94% of
+the synthetic validation scenes with the reference's 1 and 100% with ``1 - w``
+(docs/results.md, "Training levers").
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from hmt_jax.config import WIDTH_SCALE
+from hmt_jax.config import QUALITY_TARGETS, WIDTH_SCALE
 from hmt_jax.grasp.geometry import grasp_to_points, points_to_grasp
 from hmt_jax.grasp.raster import (
     _convex_setup,
@@ -152,32 +161,47 @@ def draw_grasp_maps_reference(points, count, shape):
     return out[..., 0, :, :], out[..., 1, :, :], out[..., 2, :, :]
 
 
-def training_targets(points, count, shape, width_scale: float = WIDTH_SCALE) -> np.ndarray:
+def _quality_values(width: np.ndarray, quality: str) -> np.ndarray:
+    """Per-rectangle quality target from its width target ``w`` (..., M) in [0, 1]."""
+    if quality not in QUALITY_TARGETS:
+        raise ValueError(f"quality target {quality!r}: choose from {QUALITY_TARGETS}")
+    return np.ones_like(width) if quality == "binary" else 1.0 - width
+
+
+def training_targets(
+    points, count, shape, width_scale: float = WIDTH_SCALE, quality: str = "binary"
+) -> np.ndarray:
     """Network targets ``[pos, cos 2a, sin 2a, clip(width, 0, s) / s]``: (..., H, W, 4) float32.
 
     points (..., M, 4, 2), count (...,), shape (H, W), s = ``width_scale``: 150, the factor
     :func:`hmt_jax.grasp.postprocess.post_process` multiplies the network's width by.
-    The background has angle 0, hence cos 1 and sin 0, as in the reference.
+    The background has angle 0, hence cos 1 and sin 0, as in the reference. ``quality``:
+    "binary" (the reference's ``pos = 1`` on grasp pixels) or "opening" (``pos = 1 - width``
+    there; module docstring).
     """
     pts = _as_sets(points)
     _, angle, length, _ = points_to_grasp(pts)
+    width = np.clip(length, 0.0, width_scale) / width_scale
     maps = _paint(
         pts,
         count,
         shape,
         [
-            (np.ones_like(angle), 0.0),
+            (_quality_values(width, quality), 0.0),
             (np.cos(2 * angle), 1.0),
             (np.sin(2 * angle), 0.0),
-            (np.clip(length, 0.0, width_scale) / width_scale, 0.0),
+            (width, 0.0),
         ],
     )
     return np.stack(maps, axis=-1)
 
 
-def training_targets_reference(points, count, shape, width_scale: float = WIDTH_SCALE):
+def training_targets_reference(
+    points, count, shape, width_scale: float = WIDTH_SCALE, quality: str = "binary"
+):
     """Plain twin of :func:`training_targets`: maps drawn one rectangle at a time, then the
     reference's per-pixel functions of them (on float64 angles, as the reference)."""
+    _quality_values(np.zeros(0), quality)  # the same error for a bad name
     lead, pts, count = _prepare(points, count)
     h, w = (int(shape[0]), int(shape[1]))
     out = np.zeros((len(pts), h, w, 4), dtype=np.float32)
@@ -187,8 +211,8 @@ def training_targets_reference(points, count, shape, width_scale: float = WIDTH_
             compact, angle, length = _compact(pts[i, j])
             rr, cc = polygon_pixels_reference(compact, (h, w))
             pos[rr, cc], ang[rr, cc], wid[rr, cc] = 1.0, angle, length
-        out[i] = np.stack(
-            [pos, np.cos(2 * ang), np.sin(2 * ang), np.clip(wid, 0.0, width_scale) / width_scale],
-            axis=-1,
-        )
+        wid = np.clip(wid, 0.0, width_scale) / width_scale
+        if quality == "opening":
+            pos = np.where(pos > 0, 1.0 - wid, 0.0)
+        out[i] = np.stack([pos, np.cos(2 * ang), np.sin(2 * ang), wid], axis=-1)
     return out.reshape(lead + (h, w, 4))

@@ -55,13 +55,14 @@ def grasp_loss_terms(
 ) -> dict[str, jax.Array]:
     """pred, target: (B, H, W, 4) -> {"pos", "cos", "sin", "width"}: each map's mean smooth L1;
     with ``weighting="positive"`` also {"cos_pos", "sin_pos", "width_pos"}: that map's smooth
-    L1 averaged over the pixels whose target quality is 1 (0 in a batch with none)."""
+    L1 averaged over the pixels whose target quality is > 0 (0 in a batch with none)."""
     _check(pred, target)
     if weighting not in LOSS_WEIGHTINGS:
         raise ValueError(f"loss weighting {weighting!r}: choose from {LOSS_WEIGHTINGS}")
     terms = {name: smooth_l1(pred[..., i], target[..., i]) for i, name in enumerate(OUTPUTS)}
     if weighting == "positive":
-        positive = (target[..., 0] > 0.5).astype(jnp.float32)  # (B, H, W)
+        # > 0, not 0.5: the "opening" quality target draws grasps below 1 (grasp/targets.py).
+        positive = (target[..., 0] > 0).astype(jnp.float32)  # (B, H, W)
         count = jnp.maximum(jnp.sum(positive), 1.0)
         for name in POSITIVE_TERMS:
             i = OUTPUTS.index(name)
