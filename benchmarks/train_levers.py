@@ -60,8 +60,8 @@ LEVERS: dict[str, dict] = {
     "positive_nozoom_b4_8r": dict(**_B4, epochs=8),
     # The default's recipe of before the width weight (python train.py of 2026-12-18: 5 rounds
     # of 160 steps of 4, the cheaper SSM), then what a heavier width loss and smaller steps do
-    # to it; then 12 rounds of it, its quality target drawn from the openings, and its peaks
-    # ranked by quality x slack (the embedded default's "d4e1_b2x1600_ww5_slack" exactly)
+    # to it; then 12 rounds of it, its quality target drawn from the openings, and its grasps
+    # ordered by quality x slack (the embedded default's "d4e1_b2x1600_ww5_slack" exactly)
     "d4e1_b4x800": _D4E1,
     "d4e1_b4x800_ww5": dict(_D4E1, width_weight=5.0),
     "d4e1_b2x1200_ww5": dict(_D4E1, batch_size=2, max_steps_per_epoch=240, width_weight=5.0),

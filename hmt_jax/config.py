@@ -1,8 +1,9 @@
 """The one configuration object of a training / evaluation run, with per-dataset presets.
 
 Run the embedded default (procedural RGB-D scenes, ``small`` model with ``EMBEDDED_HMT``'s
-cheaper SSM, peaks ranked by quality x slack; no download; 87.0% validation grasp accuracy,
-86.5% and 86.0% with ``--seed`` 1 and 2, 11 minutes on a 2-core CPU: docs/results.md)::
+cheaper SSM, grasps ordered by quality x slack; no download; 91.5% validation grasp
+accuracy, 83.0% and 87.5% with ``--seed`` 1 and 2, 11-14 minutes on a 2-core CPU:
+docs/results.md)::
 
     python train.py
 
@@ -51,10 +52,10 @@ DATASET_DEFAULTS: dict[str, dict[str, Any]] = {
     # (plain mean loss, zoom augmentation, here with batch 8): the positive-pixel means of the
     # angle and width maps (the plain mean left the angle unlearnt), the width map's terms
     # weighted 5x (its errors were the first failure cause), no zoom (it biased the openings),
-    # steps of a quarter of the batch, the steps a cheaper SSM buys, and the detector's peaks
-    # ranked by quality x slack (ranked by quality, the top-1 drifted onto the widest grasps,
-    # the metric's least tolerant, and longer runs ended lower) (measured gains:
-    # docs/results.md, "Training levers"). --max-steps-per-epoch 0: full epochs.
+    # steps of a quarter of the batch, the steps a cheaper SSM buys, and grasps ordered by
+    # quality x slack (by quality alone the top-1 drifted onto the widest grasps, the
+    # metric's least tolerant, and longer runs ended lower) (measured gains: docs/results.md,
+    # "Training levers"). --max-steps-per-epoch 0: full epochs.
     "synthetic_grasp": _EMBEDDED,
     # Physics-labelled benchmark scenes (data/sim_grasp): the synthetic set's settings, so the
     # two train alike, except the ranking: "slack" was measured on the synthetic set only (the
@@ -90,8 +91,8 @@ LOSS_WEIGHTINGS = ("mean", "positive")
 # reference's) or "opening" (ours: 1 - opening / width_scale, falling to 0 at the gripper's
 # maximum).
 QUALITY_TARGETS = ("binary", "opening")
-# What the detector's peaks rank (hmt_jax.grasp.postprocess.ranked): "quality" (the network's
-# quality map, the reference's) or "slack" (ours: quality x (1 - opening / width_scale)).
+# What orders the detector's grasps (hmt_jax.grasp.postprocess.rerank): "quality" (the
+# reference's) or "slack" (ours: the best quality peaks by quality x (1 - opening / scale)).
 RANKINGS = ("quality", "slack")
 # The network's width output is the gripper opening / WIDTH_SCALE px (targets clip the opening
 # to [0, WIDTH_SCALE] first): 150, as the reference's post-processing (its released GR-ConvNets
@@ -168,9 +169,10 @@ class Config:
     iou_threshold: float = 0.25
     # The network's width output is opening / width_scale px (see WIDTH_SCALE).
     width_scale: float = WIDTH_SCALE
-    # What the top-k peaks rank: "quality" (the paper protocols', GR-ConvNet's) or "slack"
-    # (quality x (1 - opening / width_scale), the embedded default's; hmt_jax.grasp.postprocess).
-    # Validation, evaluate.py, the exports and the predictor all rank alike.
+    # What orders the top-k grasps: "quality" (the paper protocols', GR-ConvNet's) or "slack"
+    # (ours, the embedded default's: the best quality peaks reordered by quality x (1 -
+    # opening / width_scale); hmt_jax.grasp.postprocess). Validation, evaluate.py, the exports
+    # and the predictor all rank alike.
     rank: str = "quality"
     # Checkpoints.
     checkpoint_every_steps: int = 0  # 0: at the end of every epoch only.

@@ -211,7 +211,7 @@ def diagnose_split(
         success, max_iou, det = score_predictions(
             pred, batch["gt_points"], batch["gt_count"], num_grasps=1, rank=rank
         )
-        q, angle, width = maps_from_prediction(pred, rank=rank)
+        q, angle, width = maps_from_prediction(pred)
         masks = _masks_for(task, batch["index"][valid])
         for i in np.flatnonzero(valid):
             n = int(batch["gt_count"][i])

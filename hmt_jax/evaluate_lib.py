@@ -56,10 +56,15 @@ def _figures(model, config, data, n: int, out_dir: Path) -> list[str]:
     fwd = nnx.jit(lambda m, x: m(x))
     for batch in data.eval_batches(pad_to_multiple=config.eval_batch_size):
         pred = np.asarray(fwd(model, batch["image"]))
-        q, angle, width = maps_from_prediction(pred, config.width_scale, config.rank)
-        from hmt_jax.grasp.postprocess import detect_grasps
+        q, angle, width = maps_from_prediction(pred, config.width_scale)
+        from hmt_jax.grasp.postprocess import candidates, detect_grasps, rerank
 
-        det = detect_grasps(q, angle, width, num_peaks=config.num_grasps)
+        # The grasps the score counts: the candidate peaks in the run's order (Config.rank).
+        k = candidates(config.rank, config.num_grasps)
+        det = detect_grasps(q, angle, width, num_peaks=k)  # (B, k, 5)
+        rows = np.nan_to_num(det[..., :2]).astype(np.int64)
+        peak_q = q[np.arange(len(q))[:, None], rows[..., 0], rows[..., 1]]  # (B, k)
+        det = rerank(det, peak_q, config.rank, config.num_grasps, config.width_scale)
         for i in np.flatnonzero(batch["valid"]):
             if len(paths) >= n:
                 return paths

@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 from hmt_jax.grasp.match import match_grasps
-from hmt_jax.grasp.postprocess import WIDTH_SCALE, post_process, ranked
+from hmt_jax.grasp.postprocess import WIDTH_SCALE, _smooth, candidates, post_process, rerank
 from hmt_jax.grasp_jax import detect_grasps_exact
 
 
@@ -49,12 +49,10 @@ class EvalResult:
 
 
 def maps_from_prediction(
-    pred: np.ndarray, width_scale: float = WIDTH_SCALE, rank: str = "quality"
+    pred: np.ndarray, width_scale: float = WIDTH_SCALE
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """pred: (B, H, W, 4) network output [pos, cos, sin, width] -> smoothed q (of the map the
-    peaks rank, ``rank``), angle, width."""
-    pred = ranked(np.asarray(pred, np.float32), rank)
-    raw = np.moveaxis(pred, -1, 1)  # (B, 4, H, W)
+    """pred: (B, H, W, 4) network output [pos, cos, sin, width] -> smoothed q, angle, width."""
+    raw = np.moveaxis(np.asarray(pred, np.float32), -1, 1)  # (B, 4, H, W)
     return post_process(raw, width_scale)
 
 
@@ -72,13 +70,18 @@ def score_predictions(
     """pred (B, H, W, 4), gt_points (B, M, 4, 2), gt_count (B,) -> (success, max_iou, grasps).
 
     ``width_scale``: gripper opening in px = width output x this (the reference's 150);
-    ``rank``: what the peaks rank (``hmt_jax.grasp.postprocess.ranked``; the reference's
+    ``rank``: what orders the grasps (``hmt_jax.grasp.postprocess.rerank``; the reference's
     "quality")."""
     # Equal to post_process + detect_grasps of the reference, computed without smoothing the
     # whole angle and width maps (docs/evaluation.md, "Fast evaluation").
-    pred = ranked(np.asarray(pred, np.float32), rank)
-    raw = np.moveaxis(pred, -1, 1)  # (B, 4, H, W)
-    grasps = detect_grasps_exact(raw, num_grasps, width_scale=width_scale)  # (B, k, 5)
+    raw = np.moveaxis(np.asarray(pred, np.float32), -1, 1)  # (B, 4, H, W)
+    k = candidates(rank, num_grasps)
+    grasps = detect_grasps_exact(raw, k, width_scale=width_scale)  # (B, k, 5)
+    if rank != "quality":
+        q = _smooth(raw[:, 0], 2.0)  # (B, H, W): the reference's quality map, as the peaks'
+        rows = np.nan_to_num(grasps[..., :2]).astype(np.int64)  # (B, k, 2)
+        peak_q = q[np.arange(len(q))[:, None], rows[..., 0], rows[..., 1]]  # (B, k)
+        grasps = rerank(grasps, peak_q, rank, num_grasps, width_scale)
     det_count = np.sum(~np.isnan(grasps[..., 0]), axis=-1)
     max_iou, success = match_grasps(
         grasps, det_count, gt_points, gt_count, threshold=iou_threshold, mode=iou_mode

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hmt_jax import cli
-from hmt_jax.config import WIDTH_SCALE
+from hmt_jax.config import RANKINGS, WIDTH_SCALE
 from hmt_jax.files import atomic_output
 
 # Re-exported: the traced function and its meta, shared with the ONNX export.
@@ -202,6 +202,12 @@ def main(argv=None) -> int:
         help="opening px = width output x this, the scale the network was trained with "
         "(ours 150; the authors' released GR-ConvNets 112); recorded in the export",
     )
+    p.add_argument(
+        "--rank",
+        choices=RANKINGS,
+        help="what the exported detector's peaks rank (default: the run's; quality for "
+        "--weights); recorded in the export",
+    )
     p.add_argument("--out", required=True, help="output file: .hmt (jax.export) or .onnx")
     p.add_argument(
         "--format", choices=("hmt", "onnx"), help="default: onnx for a .onnx --out, else hmt"
@@ -230,7 +236,7 @@ def main(argv=None) -> int:
 
         try:
             model, config, _ = load_weights_model(
-                args.weights, args.model, width_scale=args.width_scale
+                args.weights, args.model, width_scale=args.width_scale, rank=args.rank
             )
         except WeightsFileError as e:
             p.error(str(e))
@@ -238,6 +244,8 @@ def main(argv=None) -> int:
         model, config = load_model(args.checkpoint)
         if args.width_scale is not None:
             config = config.replace(width_scale=args.width_scale)
+        if args.rank is not None:
+            config = config.replace(rank=args.rank)
     if fmt == "onnx":
         from hmt_jax.export_onnx import DEFAULT_SCAN_IMPL, export_onnx
 

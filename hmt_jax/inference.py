@@ -10,7 +10,7 @@ imported only when ``inference_fn`` is called, so importing this costs nothing.
 
 from __future__ import annotations
 
-from hmt_jax.config import RANKINGS, WIDTH_SCALE
+from hmt_jax.config import WIDTH_SCALE
 
 FORMAT_VERSION = 1
 
@@ -37,20 +37,20 @@ def inference_fn(
     """model (eval mode) -> pure function image -> dict of maps and grasps (see module doc).
 
     ``width_scale``: the factor the network's width output is multiplied by to give the
-    opening in px (``Config.width_scale``: the scale it was trained with). ``rank``: what the
-    peaks rank (``Config.rank``; ``hmt_jax.grasp.postprocess.ranked``); "q" is that map.
+    opening in px (``Config.width_scale``: the scale it was trained with). ``rank``: what
+    orders the grasps (``Config.rank``; ``hmt_jax.grasp.postprocess.rerank``).
 
     ``scan_impl`` (a ``hmt_jax.ops.IMPLS`` name) replaces the model's selective-scan
     implementation in the traced copy only; every impl computes the same recurrence, and the
     ONNX export needs one that converts (``hmt_jax.export_onnx``).
     """
+    import jax.numpy as jnp
     from flax import nnx
 
     from hmt_jax import grasp_jax
-    from hmt_jax.grasp.postprocess import ranked
+    from hmt_jax.grasp.postprocess import candidates, rerank
 
-    if rank not in RANKINGS:  # at construction, not at the first trace
-        raise ValueError(f"rank {rank!r}: choose from {RANKINGS}")
+    k = candidates(rank, num_grasps)  # a bad name fails here, not at the first trace
     graphdef, state = nnx.split(model)
 
     def infer(image):
@@ -59,9 +59,14 @@ def inference_fn(
             for _, module in nnx.iter_modules(m):
                 if hasattr(module, "scan_impl"):
                     module.scan_impl = scan_impl
-        pred = ranked(m(image), rank)  # (B, S, S, 4)
+        pred = m(image)  # (B, S, S, 4)
         q, angle, width = grasp_jax.post_process(pred, width_scale)
-        grasps = grasp_jax.detect_grasps(q, angle, width, num_peaks=num_grasps)
+        grasps = grasp_jax.detect_grasps(q, angle, width, num_peaks=k)  # (B, k, 5)
+        if rank != "quality":
+            rows = jnp.nan_to_num(grasps[..., :2]).astype(jnp.int32)  # (B, k, 2)
+            flat = rows[..., 0] * q.shape[2] + rows[..., 1]
+            peak_q = jnp.take_along_axis(q.reshape(q.shape[0], -1), flat, axis=1)  # (B, k)
+            grasps = rerank(grasps, peak_q, rank, num_grasps, width_scale)
         return {
             "q": q,
             "angle": angle,

@@ -64,7 +64,7 @@ def _two_grasp_scene():
 
 
 def test_slack_ranking_prefers_the_narrower_of_two_likely_grasps():
-    from hmt_jax.grasp.postprocess import ranked
+    from hmt_jax.grasp.postprocess import rerank
 
     pred, gt, count = _two_grasp_scene()
     _, _, quality = evaluation.score_predictions(pred, gt, count)
@@ -73,17 +73,18 @@ def test_slack_ranking_prefers_the_narrower_of_two_likely_grasps():
     assert ((quality[0, 0, :2] >= 20) & (quality[0, 0, :2] < 40)).all()  # 0.9 beats 0.8 ...
     assert ((slack[0, 0, :2] >= 56) & (slack[0, 0, :2] < 76)).all()  # 0.8 x 0.87 > 0.9 x 0.6
     np.testing.assert_allclose(slack[0, 0, 3], 20.0, rtol=1e-5)  # its opening, unchanged
-    # The ranked map is quality x (1 - clip(width, 0, 1)); the other maps are untouched.
-    wide = pred.copy()
-    wide[0, 0, 0, 3] = 1.5  # beyond the maximum opening: no slack left, quality 0
-    r = ranked(wide, "slack")
-    np.testing.assert_allclose(r[..., 0], wide[..., 0] * (1 - np.clip(wide[..., 3], 0, 1)))
-    np.testing.assert_array_equal(r[..., 1:], wide[..., 1:])
-    assert r[0, 0, 0, 0] == 0 and r.dtype == np.float32
-    assert ranked(wide, "quality") is wide
-    q, _, _ = evaluation.maps_from_prediction(pred, rank="slack")
-    q0, _, _ = evaluation.maps_from_prediction(ranked(pred, "slack"))
-    np.testing.assert_array_equal(q, q0)
+    # Top-2: the same two grasps, each on its own quality peak, in the other order.
+    _, _, q2 = evaluation.score_predictions(pred, gt, count, num_grasps=2)
+    _, _, s2 = evaluation.score_predictions(pred, gt, count, num_grasps=2, rank="slack")
+    np.testing.assert_array_equal(s2[0], q2[0, ::-1])
+    # rerank: quality x (1 - clip(opening / scale)); NaN rows (no peak) last; ties stable.
+    g = np.full((1, 4, 5), np.nan, np.float32)
+    g[0, :3] = [[1, 1, 0, 150, 75], [2, 2, 0, 60, 30], [3, 3, 0, 30, 15]]
+    peak_q = np.array([[0.9, 0.5, 0.375, 0.0]], np.float32)  # scores 0, 0.3, 0.3
+    out = rerank(g, peak_q, "slack", 4)
+    np.testing.assert_array_equal(out[0, :3, 0], [2, 3, 1])
+    assert np.isnan(out[0, 3, 0])
+    np.testing.assert_array_equal(rerank(g, peak_q, "quality", 2), g[:, :2])
 
 
 def test_ranking_is_the_same_in_jax_and_in_the_exported_inference():
@@ -91,14 +92,16 @@ def test_ranking_is_the_same_in_jax_and_in_the_exported_inference():
     import jax.numpy as jnp
     from flax import nnx
 
-    from hmt_jax.grasp.postprocess import ranked
+    from hmt_jax.grasp.postprocess import rerank
     from hmt_jax.inference import inference_fn
 
     pred, gt, count = _two_grasp_scene()
-    np.testing.assert_allclose(
-        np.asarray(jax.jit(lambda p: ranked(p, "slack"))(jnp.asarray(pred))),
-        ranked(pred, "slack"),
-        rtol=1e-6,
+    g = np.full((1, 3, 5), np.nan, np.float32)
+    g[0, :2] = [[1, 1, 0, 120, 60], [2, 2, 0, 30, 15]]
+    peak_q = np.array([[0.9, 0.5, 0.0]], np.float32)
+    np.testing.assert_array_equal(
+        np.asarray(jax.jit(lambda a, b: rerank(a, b, "slack", 3))(g, peak_q)),
+        rerank(g, peak_q, "slack", 3),
     )
 
     class Fixed(nnx.Module):  # a "network" whose output is the scene's maps
@@ -116,4 +119,4 @@ def test_ranking_is_the_same_in_jax_and_in_the_exported_inference():
     with pytest.raises(ValueError, match="rank 'width'"):
         inference_fn(Fixed(pred), 1, rank="width")
     with pytest.raises(ValueError, match="rank 'width'"):
-        ranked(pred, "width")
+        rerank(g, peak_q, "width", 1)

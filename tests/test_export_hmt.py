@@ -64,6 +64,20 @@ def test_default_export_is_portable(model, tmp_path):
     assert "hmt_selective_scan" not in _program_text(path)
 
 
+def test_rank_is_the_runs_unless_overridden_and_travels_in_the_export(model, tmp_path):
+    net, config = model
+    path = _export_cli(tmp_path, net, config.replace(rank="slack"), "--platforms", "cpu")
+    call, meta = export.load_exported(path)
+    assert meta["rank"] == "slack"
+    x = peak_images(2)
+    live = jax.jit(export.inference_fn(net, K, rank="slack"))(x)
+    got = call(x)["grasps"]
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(np.asarray(live["grasps"])))
+    np.testing.assert_allclose(got, np.asarray(live["grasps"]), rtol=REL, atol=1e-4)
+    over = _export_cli(tmp_path / "q", net, config.replace(rank="slack"), "--rank", "quality")
+    assert export.load_exported(over)[1]["rank"] == "quality"
+
+
 @needs_cxx
 def test_native_export_runs_in_a_fresh_process_like_the_live_model(model, tmp_path):
     """--scan-impl native: the kernel is a custom call in the program; a new process (where

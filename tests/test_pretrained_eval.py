@@ -241,6 +241,7 @@ def test_predictor_and_export_from_weights(small_weights, tmp_path, capsys):
     assert "grconvnet" in capsys.readouterr().out
     call, meta = export.load_exported(out)
     assert meta["width_scale"] == 112.0 and meta["model"] == "grconvnet"
+    assert meta["rank"] == "quality"  # a weights file ranks as its reference
     assert (meta["image_size"], meta["in_channels"]) == (224, 4)
     x = rng.normal(size=(1, 224, 224, 4)).astype(np.float32)
     y = call(x)

@@ -79,7 +79,7 @@ def test_train_resume_evaluate_export_predict(data_dir, tmp_path):
     from hmt_jax.predict import GraspPredictor
     from hmt_jax.train_lib import train_and_evaluate
 
-    cfg = _config(data_dir)
+    cfg = _config(data_dir, rank="slack")  # a ranking of its own, to follow it everywhere
     workdir = tmp_path / "run"
     report = train_and_evaluate(cfg, workdir)
     assert report["count"] == 12 and 0.0 <= report["accuracy"] <= 1.0

@@ -122,7 +122,7 @@ def test_the_embedded_default_uses_the_levers_and_the_paper_protocols_do_not():
     assert synthetic.quality_target == "binary"  # "opening" was measured and not kept
     assert (synthetic.d_state, synthetic.ssm_expand) == (4, 1) == tuple(EMBEDDED_HMT.values())
     assert Config.for_dataset("sim_grasp").d_state == 4  # trains like synthetic_grasp
-    assert Config.for_dataset("sim_grasp").rank == "quality"  # measured on synthetic only
+    assert Config.for_dataset("sim_grasp").rank == "quality"  # slack: measured on synthetic
     # the cheaper SSM belongs to the small HMT: other networks and presets keep their own
     for other in (dict(model="grconvnet"), dict(model="ggcnn2"), dict(preset="tiny")):
         cfg = Config.for_dataset("synthetic_grasp", **other)

@@ -15,10 +15,12 @@ quality map is bit-identical to the reference's. Peaks follow skimage 0.26
 - greedily, each candidate is kept unless within Chebyshev distance ``< min_distance`` of one
   already kept, until ``num_peaks`` are kept (skimage's ``ensure_spacing``).
 
-What the peaks rank (:func:`ranked`, ``Config.rank``): "quality", the reference's, is the
-network's quality map; "slack" (ours, the embedded default's) is that map times
-``1 - clip(width, 0, 1)``, the fraction of the gripper's maximum opening left unused, so that
-of two equally likely grasps the one needing the narrower opening comes first.
+What orders the grasps (:func:`rerank`, ``Config.rank``): "quality", the reference's, is the
+peaks' quality. "slack" (ours) takes the :data:`SLACK_CANDIDATES` best peaks by quality, each
+where the reference would put it, and orders them by quality x ``1 - opening / width_scale``
+(clipped to [0, 1]), the fraction of the gripper's maximum opening left unused: of two about
+equally likely grasps the one needing the narrower opening comes first, and no grasp moves
+off its quality peak.
 """
 
 from __future__ import annotations
@@ -35,20 +37,33 @@ MIN_DISTANCE = 20
 THRESHOLD_ABS = 0.2
 
 
-def ranked(pred, rank: str = "quality"):
-    """pred (..., 4) network ``[pos, cos, sin, width]`` (numpy or jax) -> the same with the
-    quality map the peaks rank: unchanged for "quality", times ``1 - clip(width, 0, 1)`` for
-    "slack" (module docstring)."""
+# How many of the best quality peaks the "slack" ranking reorders (module docstring).
+SLACK_CANDIDATES = 5
+
+
+def candidates(rank: str, num_grasps: int) -> int:
+    """How many quality peaks to detect so that :func:`rerank` can return ``num_grasps``."""
     if rank not in RANKINGS:
         raise ValueError(f"rank {rank!r}: choose from {RANKINGS}")
+    return num_grasps if rank == "quality" else max(num_grasps, SLACK_CANDIDATES)
+
+
+def rerank(grasps, peak_q, rank: str, num_grasps: int, width_scale: float = WIDTH_SCALE):
+    """grasps (B, K, 5) ``[row, col, angle, length, width]`` of the K best quality peaks in
+    quality order (NaN rows: none), peak_q (B, K) their quality, numpy or jax -> (B,
+    num_grasps, 5): the first ``num_grasps`` by quality ("quality": unchanged) or by quality x
+    ``1 - clip(length / width_scale, 0, 1)`` ("slack"; ties keep the quality order)."""
+    candidates(rank, num_grasps)  # checks the name
     if rank == "quality":
-        return pred
-    if isinstance(pred, np.ndarray):
+        return grasps[:, :num_grasps]
+    if isinstance(grasps, np.ndarray):
         xp = np
     else:  # a jax array or tracer: jax is imported only where one is passed
         import jax.numpy as xp
-    q = pred[..., :1] * (1.0 - xp.clip(pred[..., 3:4], 0.0, 1.0))
-    return xp.concatenate([q.astype(pred.dtype), pred[..., 1:]], axis=-1)
+    slack = 1.0 - xp.clip(grasps[..., 3] / width_scale, 0.0, 1.0)
+    score = xp.where(xp.isnan(grasps[..., 0]), -xp.inf, peak_q * slack)  # (B, K)
+    order = xp.argsort(-score, axis=-1, stable=True)[:, :num_grasps]
+    return xp.take_along_axis(grasps, order[..., None], axis=1)
 
 
 @functools.cache
