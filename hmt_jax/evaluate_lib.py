@@ -57,14 +57,12 @@ def _figures(model, config, data, n: int, out_dir: Path) -> list[str]:
     for batch in data.eval_batches(pad_to_multiple=config.eval_batch_size):
         pred = np.asarray(fwd(model, batch["image"]))
         q, angle, width = maps_from_prediction(pred, config.width_scale)
-        from hmt_jax.grasp.postprocess import candidates, detect_grasps, rerank
+        from hmt_jax.grasp.postprocess import candidates, detect_grasps, peak_quality, rerank
 
         # The grasps the score counts: the candidate peaks in the run's order (Config.rank).
         k = candidates(config.rank, config.num_grasps)
         det = detect_grasps(q, angle, width, num_peaks=k)  # (B, k, 5)
-        rows = np.nan_to_num(det[..., :2]).astype(np.int64)
-        peak_q = q[np.arange(len(q))[:, None], rows[..., 0], rows[..., 1]]  # (B, k)
-        det = rerank(det, peak_q, config.rank, config.num_grasps, config.width_scale)
+        det = rerank(det, peak_quality(q, det), config.rank, config.num_grasps, config.width_scale)
         for i in np.flatnonzero(batch["valid"]):
             if len(paths) >= n:
                 return paths

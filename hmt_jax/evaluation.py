@@ -19,7 +19,14 @@ import jax
 import numpy as np
 
 from hmt_jax.grasp.match import match_grasps
-from hmt_jax.grasp.postprocess import WIDTH_SCALE, _smooth, candidates, post_process, rerank
+from hmt_jax.grasp.postprocess import (
+    WIDTH_SCALE,
+    _smooth,
+    candidates,
+    peak_quality,
+    post_process,
+    rerank,
+)
 from hmt_jax.grasp_jax import detect_grasps_exact
 
 
@@ -79,9 +86,7 @@ def score_predictions(
     grasps = detect_grasps_exact(raw, k, width_scale=width_scale)  # (B, k, 5)
     if rank != "quality":
         q = _smooth(raw[:, 0], 2.0)  # (B, H, W): the reference's quality map, as the peaks'
-        rows = np.nan_to_num(grasps[..., :2]).astype(np.int64)  # (B, k, 2)
-        peak_q = q[np.arange(len(q))[:, None], rows[..., 0], rows[..., 1]]  # (B, k)
-        grasps = rerank(grasps, peak_q, rank, num_grasps, width_scale)
+        grasps = rerank(grasps, peak_quality(q, grasps), rank, num_grasps, width_scale)
     det_count = np.sum(~np.isnan(grasps[..., 0]), axis=-1)
     max_iou, success = match_grasps(
         grasps, det_count, gt_points, gt_count, threshold=iou_threshold, mode=iou_mode

@@ -44,11 +44,10 @@ def inference_fn(
     implementation in the traced copy only; every impl computes the same recurrence, and the
     ONNX export needs one that converts (``hmt_jax.export_onnx``).
     """
-    import jax.numpy as jnp
     from flax import nnx
 
     from hmt_jax import grasp_jax
-    from hmt_jax.grasp.postprocess import candidates, rerank
+    from hmt_jax.grasp.postprocess import candidates, peak_quality, rerank
 
     k = candidates(rank, num_grasps)  # a bad name fails here, not at the first trace
     graphdef, state = nnx.split(model)
@@ -63,10 +62,7 @@ def inference_fn(
         q, angle, width = grasp_jax.post_process(pred, width_scale)
         grasps = grasp_jax.detect_grasps(q, angle, width, num_peaks=k)  # (B, k, 5)
         if rank != "quality":
-            rows = jnp.nan_to_num(grasps[..., :2]).astype(jnp.int32)  # (B, k, 2)
-            flat = rows[..., 0] * q.shape[2] + rows[..., 1]
-            peak_q = jnp.take_along_axis(q.reshape(q.shape[0], -1), flat, axis=1)  # (B, k)
-            grasps = rerank(grasps, peak_q, rank, num_grasps, width_scale)
+            grasps = rerank(grasps, peak_quality(q, grasps), rank, num_grasps, width_scale)
         return {
             "q": q,
             "angle": angle,

@@ -120,3 +120,16 @@ def test_ranking_is_the_same_in_jax_and_in_the_exported_inference():
         inference_fn(Fixed(pred), 1, rank="width")
     with pytest.raises(ValueError, match="rank 'width'"):
         rerank(g, peak_q, "width", 1)
+
+
+def test_peak_quality_reads_each_grasps_centre_in_numpy_and_jax():
+    import jax.numpy as jnp
+
+    from hmt_jax.grasp.postprocess import peak_quality
+
+    q = np.arange(2 * 6 * 7, dtype=np.float32).reshape(2, 6, 7)
+    g = np.full((2, 2, 5), np.nan, np.float32)
+    g[0, 0, :2], g[0, 1, :2], g[1, 0, :2] = (1, 2), (5, 6), (3, 0)
+    want = np.array([[q[0, 1, 2], q[0, 5, 6]], [q[1, 3, 0], q[1, 0, 0]]])  # NaN row: (0, 0)
+    np.testing.assert_array_equal(peak_quality(q, g), want)
+    np.testing.assert_array_equal(np.asarray(peak_quality(jnp.asarray(q), jnp.asarray(g))), want)

@@ -48,6 +48,24 @@ def candidates(rank: str, num_grasps: int) -> int:
     return num_grasps if rank == "quality" else max(num_grasps, SLACK_CANDIDATES)
 
 
+def _xp(a):
+    """numpy for a numpy array, else jax.numpy (imported only where a jax array is passed)."""
+    if isinstance(a, np.ndarray):
+        return np
+    import jax.numpy as jnp
+
+    return jnp
+
+
+def peak_quality(q, grasps):
+    """q (B, H, W) quality map, grasps (B, K, 5) at its peaks (NaN rows: none), numpy or jax ->
+    (B, K) q at each grasp's centre (at pixel (0, 0) for a NaN row)."""
+    xp = _xp(grasps)
+    rows = xp.nan_to_num(grasps[..., :2]).astype(xp.int32)  # (B, K, 2)
+    flat = rows[..., 0] * q.shape[2] + rows[..., 1]  # (B, K)
+    return xp.take_along_axis(q.reshape(q.shape[0], -1), flat, axis=1)
+
+
 def rerank(grasps, peak_q, rank: str, num_grasps: int, width_scale: float = WIDTH_SCALE):
     """grasps (B, K, 5) ``[row, col, angle, length, width]`` of the K best quality peaks in
     quality order (NaN rows: none), peak_q (B, K) their quality, numpy or jax -> (B,
@@ -56,10 +74,7 @@ def rerank(grasps, peak_q, rank: str, num_grasps: int, width_scale: float = WIDT
     candidates(rank, num_grasps)  # checks the name
     if rank == "quality":
         return grasps[:, :num_grasps]
-    if isinstance(grasps, np.ndarray):
-        xp = np
-    else:  # a jax array or tracer: jax is imported only where one is passed
-        import jax.numpy as xp
+    xp = _xp(grasps)
     slack = 1.0 - xp.clip(grasps[..., 3] / width_scale, 0.0, 1.0)
     score = xp.where(xp.isnan(grasps[..., 0]), -xp.inf, peak_q * slack)  # (B, K)
     order = xp.argsort(-score, axis=-1, stable=True)[:, :num_grasps]
