@@ -213,18 +213,17 @@ def diagnose_split(
         )
         q, angle, width = maps_from_prediction(pred)
         masks = _masks_for(task, batch["index"][valid])
+        gt_points, gt_count = batch["gt_points"][valid], batch["gt_count"][valid]
+        for quality in target_hits if target_maps else ():
+            # Each drawing's perfect maps of the batch, scored as one batch of predictions.
+            perfect = training_targets(gt_points, gt_count, pred.shape[1:3], quality=quality)
+            target_hits[quality] += int(score_predictions(perfect, gt_points, gt_count)[0].sum())
         for i in np.flatnonzero(valid):
             n = int(batch["gt_count"][i])
             gt = batch["gt_points"][i][:n]
             target = training_targets(
                 gt, n, pred.shape[1:3], quality=getattr(task, "quality_target", "binary")
             )
-            for quality in target_hits if target_maps else ():
-                perfect = training_targets(gt, n, pred.shape[1:3], quality=quality)
-                hit, _, _ = score_predictions(
-                    perfect[None], batch["gt_points"][i : i + 1], batch["gt_count"][i : i + 1]
-                )
-                target_hits[quality] += int(hit[0])
             angles.append(angle[i])
             widths.append(width[i])
             targets.append(target)

@@ -9,14 +9,14 @@ first as one version of GR-ConvNet's ``grasp_data.py`` does (a later one divides
 224 px while still evaluating x150; docs/evaluation.md). The background angle is 0, so its cos
 target is 1, as in the reference.
 
-``quality="opening"`` (ours, the embedded default's): a grasp's pixels get ``pos = 1 - w``
+``quality="opening"`` (ours, a measured option, not a default): a grasp's pixels get ``pos = 1 - w``
 instead of 1, ``w = clip(opening, 0, s) / s`` its width target, so the quality falls linearly
 with the opening, to 0 at the gripper's maximum ``s``. With every strip at 1, a longer-trained
 network fits the wide strips of wide objects best, the evaluator's smoothed peak then picks
 them, and wide grasps have the least slack (the hand nearly fully open; under the rectangle
 metric, whose jaw is half the opening, the least tolerance): perfect target maps score 94% of
-the synthetic validation scenes with the reference's 1 and 100% with ``1 - w``
-(docs/results.md, "Training levers").
+the synthetic validation scenes with the reference's 1 and 100% with ``1 - w``, but networks
+did not learn it within the embedded budget (docs/results.md, "Training levers").
 """
 
 from __future__ import annotations
