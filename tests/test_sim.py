@@ -185,10 +185,121 @@ def test_network_policy_goes_through_the_predictor(box_dir):
             (stub.target, stub.angle, _) = next(AnalyticPolicy().grasps_on(mask, 2.0))
             return super().propose(obs, rng)
 
-    policy = Aim(GraspPredictor(stub, meta), "stub", "stub", warm_up=False)
+    policy = Aim(GraspPredictor(stub, meta), "stub", "stub", warm_up=False, planner="top1")
     res = runner.run(runner.SimConfig(objects_dir=str(box_dir), trials=2), policy=policy,
                      progress=False)  # fmt: skip
     assert res["summary"]["successes"] == 2, res["causes"]
+
+
+class MapStub:
+    """A network whose maps peak ``offset_m`` along the closing direction from the analytic
+    policy's first grasp on the box, at that grasp's angle, with a 5 cm opening."""
+
+    size = 64
+
+    def __init__(self, offset_m: float):
+        self.offset_m = offset_m
+        self.target = self.angle = None
+
+    def aim(self, obs):
+        mask = obs.seg == obs.objects[0]
+        (r, c), self.angle, _ = next(AnalyticPolicy().grasps_on(mask, 2.0))
+        px = self.offset_m / CameraConfig().metres_per_px
+        self.target = (r - px * math.sin(self.angle), c + px * math.cos(self.angle))
+
+    def __call__(self, x):
+        cfg, n = CameraConfig(), self.size
+        s = min(cfg.width, cfg.height)
+        r0, c0 = (cfg.height - s) // 2, (cfg.width - s) // 2
+        k = n / s
+        r, c = (self.target[0] - r0) * k, (self.target[1] - c0) * k
+        length = 0.05 / cfg.metres_per_px * k
+        rr, cc = np.mgrid[0:n, 0:n]
+        q = 0.9 * np.exp(-((rr - r) ** 2 + (cc - c) ** 2) / 4.0)[None].astype(np.float32)
+        grasps = np.array([[[int(r), int(c), self.angle, length, 4]]], np.float32)
+        return {
+            "grasps": grasps,
+            "corners": np.zeros((1, 1, 4, 2), np.float32),
+            "q": q,
+            "angle": np.full_like(q, self.angle),
+            "width": np.full_like(q, length),
+        }
+
+
+def _map_stub_policy(stub: MapStub, planner: str) -> NetworkPolicy:
+    meta = {"image_size": stub.size, "in_channels": 4, "modality": "rgbd", "num_grasps": 1}
+
+    class Aim(NetworkPolicy):
+        def propose(self, obs, rng):
+            stub.aim(obs)
+            return super().propose(obs, rng)
+
+    return Aim(GraspPredictor(stub, meta), "stub", "stub", warm_up=False, planner=planner)
+
+
+def test_clearance_planner_fits_a_grasp_aimed_beside_the_box(box_dir):
+    """The network's grasp 2.5 cm off the 3 cm box along the closing direction: executed as
+    it is, a finger lands on the box; the planner centres it on the box, which is lifted."""
+    config = runner.SimConfig(objects_dir=str(box_dir), trials=2)
+    top1 = runner.run(config, policy=_map_stub_policy(MapStub(0.025), "top1"), progress=False)
+    assert top1["summary"]["successes"] == 0
+    fitted = runner.run(config, policy=_map_stub_policy(MapStub(0.025), "clearance"),
+                        progress=False)  # fmt: skip
+    assert fitted["summary"]["successes"] == 2, fitted["causes"]
+    for a in fitted["attempts"]:
+        # Opened to the box, not the network's 5 cm: its side wall, seen in perspective from
+        # up to 8 cm off the optical axis, widens the 3 cm by up to 5 mm, plus a 1.5 mm step.
+        assert BOX[0] <= a["grasp_world"][4] <= BOX[0] + 0.008
+        assert a["policy_info"]["obstruction_m"] <= 0
+
+
+def test_runner_tells_the_policy_each_outcome_and_each_new_scene(box_dir):
+    calls = []
+
+    class Recording(FixedPolicy):
+        def reset(self):
+            calls.append("reset")
+
+        def outcome(self, proposal, success):
+            calls.append(success)
+
+    cfg = runner.SimConfig(scenario="light", scenes=2, num_objects=1, max_failures=2,
+                           objects_dir=str(box_dir))  # fmt: skip
+    runner.run(cfg, policy=Recording(offset=(0.0, 0.3)), progress=False)
+    assert calls == ["reset", False, False, "reset", False, False]
+
+
+def test_repeated_failures_on_an_unchanged_scene_count_once():
+    def attempt(success, grasp, moved=0.0):
+        return {"success": success, "grasp_world": grasp, "scene_moved_m": moved}
+
+    g = [0.01, 0.02, 0.05, 0.3, 0.06]
+    near = [0.012, 0.02, 0.05, 0.3 + math.radians(3), 0.062]  # within 5 mm, 5 deg, 5 mm
+    other = [0.05, 0.02, 0.05, 0.3, 0.06]
+    scene = [
+        attempt(False, g),
+        attempt(False, near),  # the same grasp again: a repeat
+        attempt(False, other),  # another grasp
+        attempt(False, g, moved=0.02),  # a repeat, but it moved an object ...
+        attempt(False, g),  # ... so this one is on a changed scene: not a repeat
+        attempt(True, g, moved=None),
+        attempt(False, g),  # after a success: new scene
+        attempt(False, None),
+        attempt(False, None),  # "no grasp" twice
+    ]
+    assert runner.mark_repeats(scene) == 3
+    assert [a["repeat"] for a in scene] == [False, True, False, True, False, False, False,
+                                            False, True]  # fmt: skip
+
+
+def test_wilson_interval_has_width_at_0_and_100_percent():
+    lo, hi = runner.wilson_interval(20, 20)
+    assert hi == 1.0 and 0.8 < lo < 0.87  # 83.9% for 20 of 20
+    lo, hi = runner.wilson_interval(0, 20)
+    assert lo == 0.0 and 0.13 < hi < 0.2
+    lo, hi = runner.wilson_interval(50, 100)
+    assert lo == pytest.approx(0.404, abs=1e-3) and hi == pytest.approx(0.596, abs=1e-3)
+    assert runner.wilson_interval(0, 0) is None
 
 
 # --------------------------------------------------------------------------- clearing
@@ -312,6 +423,7 @@ def test_cli_writes_results_figures_and_gif(box_dir, tmp_path, capsys):
     assert set(res) >= {"summary", "per_object", "attempts", "config"}
     assert set(res["summary"]) == {
         "attempts", "successes", "grasp_success_rate", "objects", "removed", "removed_rate",
+        "grasp_success_ci95", "repeats", "distinct_success_rate", "distinct_success_ci95",
     }  # fmt: skip
     assert set(res["per_object"]["box"]) == {"attempts", "successes", "rate"}
     a = res["attempts"][0]
@@ -332,7 +444,7 @@ def test_experiments_sim_table_reuses_finished_cells(box_dir, tmp_path, monkeypa
     args += ["--objects-dir", str(box_dir), "--trials", "2", "--workdir", str(work)]
     assert experiments.main(args) == 0
     md = (work / "sim.md").read_text()
-    assert "| analytic | 100.0 ± 0.0 (2) |" in md
+    assert "| analytic | 100.0 [34, 100] (2) |" in md  # Wilson's 95% interval of 2 of 2
     assert "| isolated: object | random | analytic |" in md  # the paper's per-object layout
     assert re.search(r"\| box \| [0-2]/2 \| 2/2 \|", md)
     cells = json.loads((work / "sim.json").read_text())["cells"]
@@ -345,6 +457,37 @@ def test_experiments_sim_table_reuses_finished_cells(box_dir, tmp_path, monkeypa
     assert experiments.main(args) == 0  # everything reused
     with pytest.raises(RunConflictError, match="trials: 2 there, 3 here"):
         experiments.main([*args[:-4], "--trials", "3", "--workdir", str(work)])
+
+
+def test_table_rows_of_seeds_and_planners_and_their_mean_and_spread(tmp_path):
+    from hmt_jax.sim import table
+
+    rows = table.parse_rows("random,hmt=runs/a+runs/b, runs/c", ["clearance", "top1"])
+    assert [(r.label, r.members) for r in rows] == [
+        ("random", ("random",)),
+        ("hmt (clearance)", ("runs/a", "runs/b")),
+        ("hmt (top1)", ("runs/a", "runs/b")),
+        ("c (clearance)", ("runs/c",)),
+        ("c (top1)", ("runs/c",)),
+    ]
+    assert table.cell_dir(tmp_path, "runs/a", "light", "top1") == tmp_path / "a-top1-light"
+    assert table.cell_dir(tmp_path, "analytic", "light") == tmp_path / "analytic-light"
+    for bad in ("runs/a+runs/b", "x=analytic+random", "x="):
+        with pytest.raises(ValueError, match="--policies"):
+            table.parse_rows(bad, ["clearance"])
+
+    def res(ok, n, repeats, removed, objects):
+        summary = dict(successes=ok, attempts=n, repeats=repeats, removed=removed,
+                       objects=objects)  # fmt: skip
+        return {"summary": summary, "causes": {"collision": n - ok}, "per_object": {}}
+
+    cell = table._cell([res(8, 10, 0, 8, 10), res(6, 10, 2, 6, 10)])
+    g, d = cell["grasp_success"], cell["distinct_success"]
+    assert g["rate"] == pytest.approx(0.7) and g["sd"] == pytest.approx(math.sqrt(0.02))
+    assert d["per_run"] == [0.8, 0.75] and d["n"] == 18 and g["ci95"] is None
+    assert cell["causes"] == {"collision": 6}
+    assert table._pct(g) == "70.0 ± 14.1 (2 runs, 20)"
+    assert table._cell([res(8, 10, 0, 8, 10), None])["status"] == "pending"
 
 
 def test_analytic_width_on_a_drawn_mask():

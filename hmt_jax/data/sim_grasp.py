@@ -320,9 +320,9 @@ class SceneWorker:
         """Scene ``index`` -> {"example": TFDS example (encoded), "counts": {...}}."""
         import pybullet as p
 
+        from hmt_jax.planning import pixel_grasp
         from hmt_jax.predict import GraspPredictor
         from hmt_jax.sim.gripper import CAUSES, STROKE_M
-        from hmt_jax.sim.policies import pixel_grasp
         from hmt_jax.sim.scenes import scene_rng
 
         cfg, c = self.cfg, self.client

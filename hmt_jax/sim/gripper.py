@@ -32,26 +32,28 @@ from pathlib import Path
 
 import numpy as np
 
+from hmt_jax.planning import HandGeometry
 from hmt_jax.sim.scenes import TIME_STEP
 
-STROKE_M = 0.14  # both fingers fully open
+# The hand's collision geometry about the pad centre is hmt_jax.planning.HandGeometry's
+# default (meshes/collision/*.obj): a finger reaches 26 mm outwards from its inner face, 21 mm
+# across, and ends 7 mm below the pad centre; the palm spans 204 x 63 mm and its underside is
+# 39 mm above the pad centre.
+_HAND = HandGeometry()
+STROKE_M = _HAND.stroke_m  # both fingers fully open
 FINGER_TRAVEL_M = STROKE_M / 2
 PAD_OFFSET_M = 0.105  # hand origin -> finger pad centre (the URDF's panda_grasptarget)
 PARK = (0.0, 0.0, 1.5)  # above the camera (0.75 m): out of its view
-# The hand's collision geometry about the pad centre, metres (meshes/collision/*.obj): a
-# finger reaches 26 mm outwards from its inner face, 21 mm across, and ends 7 mm below the
-# pad centre; the palm spans 204 x 63 mm and its underside is 39 mm above the pad centre.
-FINGER_OUT_M, FINGER_ACROSS_M, FINGER_BELOW_PAD_M = 0.026, 0.021, 0.007
-PALM_ALONG_M, PALM_ACROSS_M, PALM_ABOVE_PAD_M = 0.204, 0.063, 0.039
+FINGER_ACROSS_M = _HAND.finger_across_m
 
 CAUSES = ("no grasp", "collision", "empty close", "slip")
 
 
 @dataclasses.dataclass(frozen=True)
 class GripperConfig:
-    margin_m: float = 0.02  # opening = predicted opening + margin, capped at the stroke
-    finger_depth_m: float = 0.03  # pad centre below the grasp's surface point
-    floor_m: float = 0.012  # lowest pad centre above the table (finger ends 5 mm above)
+    margin_m: float = _HAND.margin_m  # opening = predicted opening + margin, capped at the stroke
+    finger_depth_m: float = _HAND.finger_depth_m  # pad centre below the grasp's surface point
+    floor_m: float = _HAND.floor_m  # lowest pad centre above the table (finger ends 5 mm above)
     approach_m: float = 0.15  # start of the descent above the grasp
     speed_mps: float = 0.25  # descent and lift speed
     close_force_n: float = 40.0  # per finger
@@ -61,6 +63,15 @@ class GripperConfig:
     hold_s: float = 1.0
     held_above_m: float = 0.1  # success: the object's lowest point this high after the hold
     carry_force_n: float = 300.0  # strength of the constraint that moves the hand
+
+
+def hand_geometry(config: GripperConfig) -> HandGeometry:
+    """The hand as the planner sees it: its dimensions, and ``config``'s opening margin and
+    descent depth (what ``Gripper.execute`` will do)."""
+    return dataclasses.replace(
+        _HAND, margin_m=config.margin_m, finger_depth_m=config.finger_depth_m,
+        floor_m=config.floor_m,
+    )  # fmt: skip
 
 
 @dataclasses.dataclass

@@ -23,22 +23,15 @@ analytic and random ones also go through ``to_robot``, so the three share the ge
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from pathlib import Path
 
 import numpy as np
 
+from hmt_jax.planning import GraspPlanner, height_map, obstruction, pixel_grasp
 from hmt_jax.predict import CameraModel, GraspPredictor, PixelGrasps, RobotGrasp
-from hmt_jax.sim.gripper import (
-    FINGER_ACROSS_M,
-    FINGER_BELOW_PAD_M,
-    FINGER_OUT_M,
-    PALM_ABOVE_PAD_M,
-    PALM_ACROSS_M,
-    PALM_ALONG_M,
-    STROKE_M,
-    GripperConfig,
-)
+from hmt_jax.sim.gripper import FINGER_ACROSS_M, STROKE_M, GripperConfig, hand_geometry
 
 
 @dataclasses.dataclass
@@ -58,23 +51,6 @@ class Proposal:
     length_px: float  # opening in image pixels
     corners: np.ndarray  # (4, 2) (row, col): the rectangle to draw
     info: dict = dataclasses.field(default_factory=dict)  # policy-specific, kept per attempt
-
-
-def pixel_grasp(center, angle: float, length: float, width: float = 20.0, quality=1.0):
-    """One grasp rectangle in pixels -> ``PixelGrasps`` (what ``predict`` returns)."""
-    from hmt_jax.grasp.geometry import grasp_to_points
-
-    c = np.asarray(center, np.float64)[None]
-    corners = grasp_to_points(c, np.array([angle]), np.array([length]), np.array([width]))
-    return PixelGrasps(
-        center=c,
-        angle=np.array([angle]),
-        length=np.array([length]),
-        width=np.array([width]),
-        quality=np.array([quality]),
-        corners=np.asarray(corners, np.float64),
-        maps={},
-    )
 
 
 def _first_reachable(grasps: PixelGrasps, depth, camera) -> Proposal | None:
@@ -108,6 +84,12 @@ class Policy:
 
     def propose(self, obs: Observation, rng: np.random.Generator) -> Proposal | None:
         raise NotImplementedError
+
+    def reset(self) -> None:
+        """A new scene begins."""
+
+    def outcome(self, proposal: Proposal, success: bool) -> None:
+        """What ``proposal`` did when executed (the runner calls this after each attempt)."""
 
     def describe(self) -> dict:
         return {"policy": self.name}
@@ -208,64 +190,41 @@ class AnalyticPolicy(Policy):
     def obstruction(self, g: RobotGrasp, height: np.ndarray, camera: CameraModel) -> float:
         """How far (m) the scene rises above the fingertips or the palm at grasp ``g``;
         <= 0: the hand reaches its grasp depth without touching anything."""
-        cfg = self.gripper
-        pad_z = max(float(g.position[2]) - cfg.finger_depth_m, cfg.floor_m)
-        opening = min(g.opening_m + cfg.margin_m, STROKE_M)
-        u = np.array([math.cos(g.yaw), math.sin(g.yaw)])  # closing direction, world
-        v = np.array([-u[1], u[0]])
-        finger_at = opening / 2 + FINGER_OUT_M / 2
-        boxes = [
-            (s * finger_at, FINGER_OUT_M, FINGER_ACROSS_M, pad_z - FINGER_BELOW_PAD_M)
-            for s in (1.0, -1.0)
-        ]
-        boxes.append((0.0, PALM_ALONG_M, PALM_ACROSS_M, pad_z + PALM_ABOVE_PAD_M))
-        worst = -np.inf
-        for offset, size_u, size_v, limit in boxes:
-            # 3 mm beyond each side: what the hand would brush past on the way down.
-            a = np.arange(-size_u / 2 - 0.003, size_u / 2 + 0.003 + 1e-9, self.sample_m)
-            b = np.arange(-size_v / 2, size_v / 2 + 1e-9, self.sample_m)
-            aa, bb = np.meshgrid(a + offset, b, indexing="ij")
-            xy = g.position[:2] + aa.reshape(-1, 1) * u + bb.reshape(-1, 1) * v
-            xyz = np.concatenate([xy, np.full((len(xy), 1), limit)], axis=1)
-            rows, cols = world_to_pixel(xyz, camera)
-            h, w = height.shape
-            r, c = np.round(rows).astype(int), np.round(cols).astype(int)
-            inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
-            below = height[r[inside], c[inside]]
-            below = below[np.isfinite(below)]
-            if below.size:
-                worst = max(worst, float(below.max()) - limit)
-        return worst
+        return obstruction(g, height, camera, hand_geometry(self.gripper), sample_m=self.sample_m)
 
 
-def height_map(depth: np.ndarray, camera: CameraModel) -> np.ndarray:
-    """Depth (H, W) metres -> the world z (H, W) of every pixel's surface point (NaN where
-    there is no depth)."""
-    h, w = depth.shape
-    rows, cols = np.mgrid[0:h, 0:w]
-    z = np.where(depth > 0, depth, np.nan).astype(np.float64)
-    p_cam = np.stack([(cols - camera.cx) * z / camera.fx, (rows - camera.cy) * z / camera.fy, z])
-    T = np.asarray(camera.cam_to_base, np.float64)
-    return np.tensordot(T[2, :3], p_cam, axes=1) + T[2, 3]
-
-
-def world_to_pixel(xyz: np.ndarray, camera: CameraModel) -> tuple[np.ndarray, np.ndarray]:
-    """World points (N, 3) metres -> their (rows, cols) (N,) in the image."""
-    T = np.asarray(camera.cam_to_base, np.float64)
-    p_cam = (np.asarray(xyz, np.float64) - T[:3, 3]) @ T[:3, :3]  # R^T (p - t), row-wise
-    z = p_cam[:, 2]
-    return camera.cy + camera.fy * p_cam[:, 1] / z, camera.cx + camera.fx * p_cam[:, 0] / z
+PLANNERS = ("clearance", "top1")
 
 
 class NetworkPolicy(Policy):
-    """A ``GraspPredictor``: its best grasp with valid depth, in metres via the camera."""
+    """A ``GraspPredictor`` and how its grasps become one to execute (``planner``):
 
-    def __init__(self, predictor: GraspPredictor, name: str, source: str, warm_up: bool = True):
+    * ``clearance`` (the default): ``hmt_jax.planning.GraspPlanner``: the quality map's peaks in
+      the network's order, each fitted to the depth between the fingers and checked for the
+      fingers' and the palm's clearance, a grasp that failed on the unchanged scene not
+      proposed again; the first that passes is executed.
+    * ``top1``: the network's best grasp with valid depth, as it is (the image protocol's
+      top-1: what the network alone does).
+    """
+
+    def __init__(
+        self,
+        predictor: GraspPredictor,
+        name: str,
+        source: str,
+        warm_up: bool = True,
+        planner: str = "clearance",
+        gripper: GripperConfig | None = None,
+    ):
         import time
 
+        if planner not in PLANNERS:
+            raise ValueError(f"--planner {planner!r}: choose from {PLANNERS}")
         self.predictor = predictor
         self.name = name
         self.source = source
+        self.planner_name = planner
+        self.planner = GraspPlanner(hand_geometry(gripper or GripperConfig()))
         self.warmup_s = None
         if warm_up:  # compile now, so that per-attempt latencies are the network's
             t = time.perf_counter()
@@ -275,13 +234,42 @@ class NetworkPolicy(Policy):
 
     def propose(self, obs, rng):
         grasps = self.predictor.predict(rgb=obs.rgb, depth=obs.depth)
-        return _first_reachable(grasps, obs.depth, obs.camera)
+        if self.planner_name == "top1":
+            return _first_reachable(grasps, obs.depth, obs.camera)
+        meta = self.predictor.meta
+        plan = self.planner.plan(
+            grasps,
+            obs.depth,
+            obs.camera,
+            rank=meta.get("rank", "quality"),
+            width_scale=float(meta.get("width_scale", 150.0)),
+        )
+        if plan is None:
+            return None
+        corners = pixel_grasp(plan.center, plan.angle, plan.length_px).corners[0]
+        info = dict(
+            obstruction_m=plan.obstruction_m,
+            candidate=plan.candidate,
+            turn_rad=plan.turn,
+            checked=plan.checked,
+        )
+        return Proposal(plan.grasp, plan.center, plan.angle, plan.length_px, corners, info)
+
+    def reset(self) -> None:
+        self.planner.reset()
+
+    def outcome(self, proposal: Proposal, success: bool) -> None:
+        if success:
+            self.planner.reset()  # the scene changed
+        else:
+            self.planner.failed(proposal.grasp)
 
     def describe(self) -> dict:
         meta = self.predictor.meta
         return {
             "policy": self.name,
             "source": self.source,
+            "planner": self.planner_name,
             "warmup_s": self.warmup_s,
             **{k: meta.get(k) for k in ("model", "preset", "modality", "image_size")},
         }
@@ -298,10 +286,16 @@ def policy_name(spec: str) -> str:
     return path.parent.name if path.name == "best" else path.name
 
 
-def make_policy(spec: str, num_grasps: int = 1, gripper: GripperConfig | None = None) -> Policy:
+def make_policy(
+    spec: str,
+    num_grasps: int = 1,
+    gripper: GripperConfig | None = None,
+    planner: str = "clearance",
+) -> Policy:
     """``--policy``: ``random``, ``analytic``, a run folder, a checkpoint folder, a ``.hmt``
     or ``.onnx`` export, or a GR-ConvNet ``.npz`` weights file (see the module docstring);
-    ``gripper``: the hand the analytic policy plans for."""
+    ``gripper``: the hand the analytic policy and the planner plan for; ``planner``: how a
+    network's grasps are chosen (``NetworkPolicy``)."""
     if spec == "random":
         return RandomPolicy()
     if spec == "analytic":
@@ -312,10 +306,11 @@ def make_policy(spec: str, num_grasps: int = 1, gripper: GripperConfig | None = 
             f"--policy {spec}: no such file or folder (or use 'random' / 'analytic')"
         )
     name = policy_name(spec)
+    net = functools.partial(NetworkPolicy, name=name, source=spec, planner=planner, gripper=gripper)
     if path.suffix == ".hmt":
-        return NetworkPolicy(GraspPredictor.from_export(path), name, spec)
+        return net(GraspPredictor.from_export(path))
     if path.suffix == ".onnx":
-        return NetworkPolicy(GraspPredictor.from_onnx(path), name, spec)
+        return net(GraspPredictor.from_onnx(path))
     if path.suffix == ".npz":
         if not hasattr(GraspPredictor, "from_weights"):
             raise ValueError(
@@ -328,12 +323,12 @@ def make_policy(spec: str, num_grasps: int = 1, gripper: GripperConfig | None = 
         predictor = GraspPredictor.from_weights(
             path, model="grconvnet", width_scale=112.0, num_grasps=num_grasps
         )
-        return NetworkPolicy(predictor, name, spec)
+        return net(predictor)
     if path.is_dir():
         from hmt_jax.evaluate_lib import _fold_checkpoints
 
         checkpoint = _fold_checkpoints(path)[0][1]
-        return NetworkPolicy(GraspPredictor.from_checkpoint(checkpoint, num_grasps), name, spec)
+        return net(GraspPredictor.from_checkpoint(checkpoint, num_grasps))
     raise ValueError(
         f"--policy {spec}: not a run or checkpoint folder, .hmt, .onnx or .npz weights file"
     )

@@ -27,14 +27,17 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from hmt_jax import cli
+from hmt_jax.files import atomic_write_text
 from hmt_jax.sim.camera import CameraConfig, render, side_view
 from hmt_jax.sim.gripper import CAUSES, STROKE_M, Gripper, GripperConfig
-from hmt_jax.sim.policies import Observation, Policy, make_policy, policy_name
+from hmt_jax.sim.policies import PLANNERS, Observation, Policy, make_policy, policy_name
 from hmt_jax.sim.scenes import (
     SCENARIOS,
     TIME_STEP,
     build_scene,
+    moved,
     object_set,
+    poses,
     remove_lost,
     scene_rng,
     settle,
@@ -51,6 +54,7 @@ class SimConfig:
     objects: str = "pybullet"  # an object set name (scenes.OBJECT_SETS) ...
     objects_dir: str | None = None  # ... or a folder of <name>/model.urdf (wins)
     policy: str = "analytic"
+    planner: str = "clearance"  # how a network's grasps are chosen (policies.NetworkPolicy)
     trials: int = 20  # isolated: scenes (one attempt each) per object
     scenes: int = 10  # the other scenarios: scenes to clear
     num_objects: int | None = None  # objects per scene (default: the scenario's)
@@ -63,6 +67,8 @@ class SimConfig:
     def __post_init__(self):
         if self.scenario not in SCENARIOS:
             raise ValueError(f"--scenario {self.scenario!r}: choose from {tuple(SCENARIOS)}")
+        if self.planner not in PLANNERS:
+            raise ValueError(f"--planner {self.planner!r}: choose from {PLANNERS}")
         for name in ("trials", "scenes", "max_failures"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be >= 1")
@@ -102,7 +108,9 @@ class Worker:
         self.config = config
         self.objects = object_set(config.objects, config.objects_dir)
         self.policy = (
-            policy if policy is not None else make_policy(config.policy, gripper=config.gripper)
+            policy
+            if policy is not None
+            else make_policy(config.policy, gripper=config.gripper, planner=config.planner)
         )
         self.client = p.connect(p.DIRECT)
         self.gripper = Gripper(self.client, config.gripper)
@@ -126,6 +134,7 @@ class Worker:
         policy_rng = scene_rng(cfg.scenario, cfg.seed, index, POLICY_STREAM)
         attempts, images, frames = [], [], []
         failures, removed = 0, 0
+        self.policy.reset()
         max_attempts = 1 if cfg.scenario == "isolated" else None
         while state.bodies and failures < cfg.max_failures:
             if max_attempts is not None and len(attempts) >= max_attempts:
@@ -157,6 +166,7 @@ class Worker:
                 frames.append([])
             want_image = figures and index < figures and k < figures
             g = prop.grasp
+            before = poses(c, state.bodies)
             t = _clock()
             out = self.gripper.execute(
                 g.position,
@@ -179,7 +189,9 @@ class Worker:
             timing["physics_s"] = out.physics_s + time.perf_counter() - t_settle
             timing["physics_cpu_s"] = _since(t)[1]
             lost = remove_lost(c, state)
+            scene_moved = moved(c, before, state.bodies)
             failures = 0 if out.success else failures + 1
+            self.policy.outcome(prop, out.success)
             record.update(
                 object=name,
                 success=out.success,
@@ -193,6 +205,7 @@ class Worker:
                 pad_z_m=out.pad_z_m,
                 lifted=lifted,
                 lost=lost,
+                scene_moved_m=scene_moved if math.isfinite(scene_moved) else None,
                 sim_s=out.sim_s + settle_s,
                 timing=timing,
             )
@@ -358,8 +371,55 @@ def binomial_se(successes: int, n: int) -> float | None:
     return math.sqrt(p * (1 - p) / n)
 
 
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float] | None:
+    """Wilson's score interval of a success rate (95% with the default z): unlike p +- SE it
+    has a width at 0 and at 100%; None without trials."""
+    if n == 0:
+        return None
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+# Two failed grasps on a scene that did not change in between are the same grasp if they are
+# this close (position m, yaw rad, opening m); a scene changed if an object moved this far.
+SAME_GRASP = (0.005, math.radians(5), 0.005)
+SCENE_CHANGED_M = 0.005
+
+
+def _same_grasp(a, b) -> bool:
+    if a is None or b is None:  # "no grasp" repeats "no grasp"
+        return a is b
+    d_yaw = abs((a[3] - b[3] + math.pi / 2) % math.pi - math.pi / 2)
+    d_pos = math.dist(a[:3], b[:3])
+    return d_pos <= SAME_GRASP[0] and d_yaw <= SAME_GRASP[1] and abs(a[4] - b[4]) <= SAME_GRASP[2]
+
+
+def mark_repeats(attempts: list[dict]) -> int:
+    """Sets ``repeat`` on each attempt of one scene (in order): True for a failure identical
+    to an earlier failure on the unchanged scene (nothing lifted, lost or moved more than
+    ``SCENE_CHANGED_M`` since). -> the number of repeats."""
+    failed: list = []
+    count = 0
+    for a in attempts:
+        a["repeat"] = not a["success"] and any(_same_grasp(a["grasp_world"], f) for f in failed)
+        count += a["repeat"]
+        moved_m = a.get("scene_moved_m", 0.0 if a["grasp_world"] is None else None)
+        if a["success"] or moved_m is None or moved_m > SCENE_CHANGED_M:
+            failed = []
+        elif not a["repeat"]:
+            failed.append(a["grasp_world"])
+    return count
+
+
 def results(config: SimConfig, scenes: list[dict], policy: dict, wall_s: float, workers: int):
-    """The results.json content: summary, per_object, attempts, config, scenes, timing."""
+    """The results.json content: summary, per_object, attempts, config, scenes, timing.
+
+    Beside the rate per attempt, the summary's ``distinct_success_rate`` counts a failure
+    repeated on an unchanged scene once (``mark_repeats``): a deterministic policy's repeated
+    collision then weighs as one trial, not as the stopping rule's four."""
+    repeats = sum(mark_repeats(s["attempts"]) for s in scenes)
     attempts = [a for s in scenes for a in s["attempts"]]
     n, ok = len(attempts), sum(a["success"] for a in attempts)
     placed = sum(len(s["placed"]) for s in scenes)
@@ -394,6 +454,10 @@ def results(config: SimConfig, scenes: list[dict], policy: dict, wall_s: float, 
             "attempts": n,
             "successes": ok,
             "grasp_success_rate": ok / n if n else None,
+            "grasp_success_ci95": wilson_interval(ok, n),
+            "repeats": repeats,
+            "distinct_success_rate": ok / (n - repeats) if n > repeats else None,
+            "distinct_success_ci95": wilson_interval(ok, n - repeats),
             "objects": placed,
             "removed": removed,
             "removed_rate": removed / placed if placed else None,
@@ -421,22 +485,30 @@ def results(config: SimConfig, scenes: list[dict], policy: dict, wall_s: float, 
 
 
 def _rate(successes: int, n: int) -> str:
+    """ "85.0 [80.0, 89.0]": the rate and its Wilson 95% interval, in percent."""
     if n == 0:
         return "-"
-    return f"{100 * successes / n:.1f} ± {100 * binomial_se(successes, n):.1f}"
+    lo, hi = wilson_interval(successes, n)
+    return f"{100 * successes / n:.1f} [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
 def render_table(res: dict) -> str:
-    """Markdown: the summary, the failure causes and the per-object rates (± binomial SE)."""
+    """Markdown: the summary, the failure causes and the per-object rates (Wilson 95%)."""
     s, cfg = res["summary"], res["config"]
     objects = cfg["objects_dir"] or cfg["objects"]
+    planner = cfg["policy_info"].get("planner")
+    distinct = s["attempts"] - s["repeats"]
     lines = [
-        f"policy {cfg['policy_info']['policy']}, scenario {cfg['scenario']}, objects {objects}, "
-        f"seed {cfg['seed']}: {cfg['scenes_run']} scenes",
+        f"policy {cfg['policy_info']['policy']}"
+        + (f" (planner {planner})" if planner else "")
+        + f", scenario {cfg['scenario']}, objects {objects}, seed {cfg['seed']}: "
+        f"{cfg['scenes_run']} scenes; rates (%) with their Wilson 95% intervals",
         "",
-        "| attempts | successes | grasp success (%) | objects | removed | removed (%) |",
-        "| --- | --- | --- | --- | --- | --- |",
+        "| attempts | successes | grasp success | repeats | success, repeats once "
+        "| objects | removed | removed (%) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
         f"| {s['attempts']} | {s['successes']} | {_rate(s['successes'], s['attempts'])} "
+        f"| {s['repeats']} | {_rate(s['successes'], distinct)} "
         f"| {s['objects']} | {s['removed']} | {_rate(s['removed'], s['objects'])} |",
         "",
         "failures: "
@@ -509,9 +581,8 @@ def write_outputs(res: dict, out: str | Path, images=(), frames=()) -> Path:
         imageio.mimsave(out / "attempts.gif", flat, duration=1000 * 8 * TIME_STEP, loop=0)
         paths.append(str(out / "attempts.gif"))
     res["figures"] = paths
-    path = out / "results.json"
-    path.write_text(json.dumps(res, indent=1))
-    (out / "results.md").write_text(render_table(res))
+    path = atomic_write_text(out / "results.json", json.dumps(res, indent=1))
+    atomic_write_text(out / "results.md", render_table(res))
     return path
 
 
@@ -535,6 +606,13 @@ def parse_args(argv=None):
         "--policy",
         default="analytic",
         help="random | analytic | run folder | checkpoint | model.hmt | model.onnx | weights.npz",
+    )
+    p.add_argument(
+        "--planner",
+        default=SimConfig.planner,
+        choices=PLANNERS,
+        help="a network's grasp: 'clearance' (peaks fitted to the depth and checked for the "
+        "hand's clearance, failed grasps not repeated) or 'top1' (its best grasp as it is)",
     )
     p.add_argument("--trials", type=int, default=20, help="isolated: trials per object")
     p.add_argument("--scenes", type=int, default=10, help="other scenarios: scenes to clear")

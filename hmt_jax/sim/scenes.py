@@ -190,6 +190,24 @@ def in_workspace(client: int, body: int) -> bool:
     return abs(x) <= WORKSPACE_HALF_M and abs(y) <= WORKSPACE_HALF_M and z > -0.05
 
 
+def poses(client: int, bodies) -> dict[int, np.ndarray]:
+    """Each body's base position (3,) metres."""
+    import pybullet as p
+
+    return {
+        b: np.asarray(p.getBasePositionAndOrientation(b, physicsClientId=client)[0]) for b in bodies
+    }
+
+
+def moved(client: int, before: dict[int, np.ndarray], bodies) -> float:
+    """The largest displacement (m) of the bodies of ``before`` since, ``bodies`` those still
+    in the scene; inf if one of ``before`` is gone (lifted or lost)."""
+    if set(before) - set(bodies):
+        return math.inf
+    now = poses(client, before)
+    return max((float(np.linalg.norm(now[b] - pos)) for b, pos in before.items()), default=0.0)
+
+
 def remove_lost(client: int, state: SceneState) -> list[str]:
     """Removes objects outside the workspace; -> their names (also added to ``state.lost``)."""
     import pybullet as p

@@ -1,0 +1,358 @@
+"""Which grasp a parallel-jaw hand can execute top-down: a network's candidates checked
+against the depth image (numpy only; the robot side of ``GraspPredictor``).
+
+A grasp detector scores pixels; it does not know the hand. In clutter its best grasp often
+puts a finger on the object beside the target or on the target's own rim, or the palm on a
+taller neighbour, and the deterministic loop repeats that grasp on the unchanged scene. The
+planner turns the network's quality map into grasps the hand can reach:
+
+1. **Candidates**: the quality map's local maxima (``min_distance`` apart, above
+   ``threshold``), in the network's order, each with the angle the network predicts there and
+   a few turns of it (``turns``).
+2. **Fit** (``fit_grasp``): along the closing line through the candidate, the scene's height
+   at the finger pads' level gives the contiguous extent of what lies between the fingers;
+   the grasp is centred on it and opened to it. A candidate whose centre is on the table (an
+   empty close) or whose extent exceeds the stroke is dropped.
+3. **Clearance** (``obstruction``): the fingers' and the palm's footprints at the fitted
+   grasp (the hand's dimensions, ``HandGeometry``) must reach their depth without meeting the
+   scene.
+4. **Memory**: a grasp that failed on a scene is not proposed again within ``exclude_m`` /
+   ``exclude_rad`` of itself until something was lifted (``GraspPlanner.failed``,
+   ``GraspPlanner.reset``).
+
+The first candidate that passes is returned; where none does, the least obstructed one
+(the network's first choice if nothing fits at all), so a policy always acts.
+
+Coordinates: the camera model's base frame with the table top at ``table_z`` (the
+simulator's world has it at 0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from hmt_jax.predict import CameraModel, PixelGrasps, RobotGrasp, _square_crop
+
+
+@dataclasses.dataclass(frozen=True)
+class HandGeometry:
+    """A parallel-jaw hand about its finger pads' centre, metres; defaults: the simulator's
+    Panda hand with a 140 mm stroke (``hmt_jax.sim.gripper``, its collision meshes)."""
+
+    stroke_m: float = 0.14  # both fingers fully open
+    finger_out_m: float = 0.026  # a finger's reach outwards from its inner face
+    finger_across_m: float = 0.021  # a finger's size across the closing direction
+    finger_below_pad_m: float = 0.007  # fingertip below the pad centre
+    palm_along_m: float = 0.204
+    palm_across_m: float = 0.063
+    palm_above_pad_m: float = 0.039  # palm underside above the pad centre
+    margin_m: float = 0.02  # the executed opening: planned opening + margin
+    finger_depth_m: float = 0.03  # pad centre below the grasp's surface point
+    floor_m: float = 0.012  # lowest pad centre above the table
+
+    def pad_z(self, surface_z: float, table_z: float = 0.0) -> float:
+        """Height the pads close at for a grasp on a surface at ``surface_z``."""
+        return max(surface_z - self.finger_depth_m, table_z + self.floor_m)
+
+
+def height_map(depth: np.ndarray, camera: CameraModel) -> np.ndarray:
+    """Depth (H, W) metres -> the base-frame z (H, W) of every pixel's surface point (NaN
+    where there is no depth)."""
+    h, w = depth.shape
+    rows, cols = np.mgrid[0:h, 0:w]
+    z = np.where(depth > 0, depth, np.nan).astype(np.float64)
+    p_cam = np.stack([(cols - camera.cx) * z / camera.fx, (rows - camera.cy) * z / camera.fy, z])
+    T = np.asarray(camera.cam_to_base, np.float64)
+    return np.tensordot(T[2, :3], p_cam, axes=1) + T[2, 3]
+
+
+def world_to_pixel(xyz: np.ndarray, camera: CameraModel) -> tuple[np.ndarray, np.ndarray]:
+    """Base-frame points (N, 3) metres -> their (rows, cols) (N,) in the image."""
+    T = np.asarray(camera.cam_to_base, np.float64)
+    p_cam = (np.asarray(xyz, np.float64) - T[:3, 3]) @ T[:3, :3]  # R^T (p - t), row-wise
+    z = p_cam[:, 2]
+    return camera.cy + camera.fy * p_cam[:, 1] / z, camera.cx + camera.fx * p_cam[:, 0] / z
+
+
+def _heights_at(xyz: np.ndarray, height: np.ndarray, camera: CameraModel) -> np.ndarray:
+    """The height map at the pixels under points (N, 3) -> (N,) (NaN outside or no depth)."""
+    rows, cols = world_to_pixel(xyz, camera)
+    h, w = height.shape
+    r, c = np.round(rows).astype(int), np.round(cols).astype(int)
+    inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+    out = np.full(len(xyz), np.nan)
+    out[inside] = height[r[inside], c[inside]]
+    return out
+
+
+def _box_points(centre_xy, u, v, offset, size_u, size_v, z, step) -> np.ndarray:
+    """Grid points (N, 3) of a box ``size_u`` x ``size_v`` centred ``offset`` along ``u``."""
+    a = np.arange(-size_u / 2, size_u / 2 + 1e-9, step) + offset
+    b = np.arange(-size_v / 2, size_v / 2 + 1e-9, step)
+    aa, bb = np.meshgrid(a, b, indexing="ij")
+    xy = np.asarray(centre_xy)[:2] + aa.reshape(-1, 1) * u + bb.reshape(-1, 1) * v
+    return np.concatenate([xy, np.full((len(xy), 1), z)], axis=1)
+
+
+def obstruction(
+    g: RobotGrasp,
+    height: np.ndarray,
+    camera: CameraModel,
+    hand: HandGeometry = HandGeometry(),
+    table_z: float = 0.0,
+    sample_m: float = 0.003,
+) -> float:
+    """How far (m) the scene rises above the fingertips or the palm at grasp ``g`` (opened to
+    ``g.opening_m`` + the margin); <= 0: the hand reaches its depth without touching."""
+    pad_z = hand.pad_z(float(g.position[2]), table_z)
+    opening = min(g.opening_m + hand.margin_m, hand.stroke_m)
+    u = np.array([math.cos(g.yaw), math.sin(g.yaw)])  # closing direction, base frame
+    v = np.array([-u[1], u[0]])
+    finger_at = opening / 2 + hand.finger_out_m / 2
+    # 3 mm beyond each side along the closing line: what the hand brushes past on the way down.
+    boxes = [
+        (s * finger_at, hand.finger_out_m + 0.006, hand.finger_across_m,
+         pad_z - hand.finger_below_pad_m)
+        for s in (1.0, -1.0)
+    ]  # fmt: skip
+    palm_z = pad_z + hand.palm_above_pad_m
+    boxes.append((0.0, hand.palm_along_m + 0.006, hand.palm_across_m, palm_z))
+    worst = -np.inf
+    for offset, size_u, size_v, limit in boxes:
+        pts = _box_points(g.position, u, v, offset, size_u, size_v, limit, sample_m)
+        below = _heights_at(pts, height, camera)
+        below = below[np.isfinite(below)]
+        if below.size:
+            worst = max(worst, float(below.max()) - limit)
+    return worst
+
+
+def fit_grasp(
+    g: RobotGrasp,
+    height: np.ndarray,
+    camera: CameraModel,
+    hand: HandGeometry = HandGeometry(),
+    table_z: float = 0.0,
+    step_m: float = 0.0015,
+) -> RobotGrasp | None:
+    """``g`` centred on, and opened to, what lies between its fingers at pad level; None if
+    nothing does (they would close on bare table) or it is wider than the stroke allows.
+
+    Along the closing line through ``g``, a point is occupied where the scene under a
+    finger's width rises above the fingertips; the contiguous occupied run nearest the centre
+    within ``g``'s opening is what the fingers must close around."""
+    surface = _heights_at(np.asarray(g.position, np.float64)[None], height, camera)[0]
+    z = float(g.position[2]) if not np.isfinite(surface) else float(surface)
+    pad_z = hand.pad_z(z, table_z)
+    tip = pad_z - hand.finger_below_pad_m
+    u = np.array([math.cos(g.yaw), math.sin(g.yaw)])
+    v = np.array([-u[1], u[0]])
+    reach = hand.stroke_m / 2 + 0.01
+    t = np.arange(-reach, reach + 1e-9, step_m)  # (T,) along the closing line
+    across = np.linspace(-hand.finger_across_m / 2, hand.finger_across_m / 2, 5)  # (5,)
+    xy = np.asarray(g.position[:2]) + t[:, None, None] * u + across[None, :, None] * v
+    pts = np.concatenate([xy.reshape(-1, 2), np.full((xy.size // 2, 1), tip)], axis=1)
+    prof = _heights_at(pts, height, camera).reshape(len(t), len(across))
+    occupied = np.nanmax(np.where(np.isnan(prof), -np.inf, prof), axis=1) > tip + 0.003  # (T,)
+    # What the fingers, opened as ``g`` says, would close on: the occupied point nearest the
+    # centre within half the opening (at least a step either side).
+    mid = len(t) // 2
+    span = np.abs(t) <= max(g.opening_m / 2, step_m)
+    hits = np.nonzero(occupied & span)[0]
+    if hits.size == 0:
+        return None  # the fingers would close on nothing
+    lo = hi = int(hits[np.argmin(np.abs(hits - mid))])
+    while lo > 0 and occupied[lo - 1]:
+        lo -= 1
+    while hi < len(t) - 1 and occupied[hi + 1]:
+        hi += 1
+    if lo == 0 or hi == len(t) - 1:
+        return None  # occupied beyond the stroke on one side
+    opening = float(t[hi] - t[lo]) + step_m
+    if opening + hand.margin_m > hand.stroke_m:
+        return None
+    xy_c = np.asarray(g.position[:2]) + (t[lo] + t[hi]) / 2 * u
+    sz = _heights_at(np.array([[*xy_c, z]]), height, camera)[0]
+    position = np.array([*xy_c, float(sz) if np.isfinite(sz) else z])
+    T = np.asarray(camera.cam_to_base, np.float64)
+    depth_m = float(((position - T[:3, 3]) @ T[:3, :3])[2])
+    rows, cols = world_to_pixel(position[None], camera)
+    return dataclasses.replace(
+        g, position=position, opening_m=opening, depth_m=depth_m, pixel=(rows[0], cols[0])
+    )
+
+
+def map_candidates(
+    grasps: PixelGrasps,
+    image_shape: tuple[int, int],
+    num: int = 40,
+    min_distance: int = 4,
+    threshold: float = 0.1,
+    rank: str = "quality",
+    width_scale: float = 150.0,
+) -> list[tuple[tuple[float, float], float, float, float]]:
+    """The quality map's local maxima (``grasps.maps`` at network resolution) -> up to
+    ``num`` candidates ``((row, col), angle rad, opening px, quality)`` in the full image's
+    pixels, ordered by quality (``rank="slack"``: quality x (1 - opening / width_scale) at
+    network resolution, the detector's "slack" order)."""
+    import cv2
+
+    q = np.asarray(grasps.maps["q"], np.float32)  # (S, S)
+    angle = np.asarray(grasps.maps["angle"])
+    width = np.asarray(grasps.maps["width"])
+    size = q.shape[0]
+    kernel = np.ones((2 * min_distance + 1, 2 * min_distance + 1), np.uint8)
+    peaks = (q >= cv2.dilate(q, kernel)) & (q > threshold)
+    rr, cc = np.nonzero(peaks)
+    score = q[rr, cc]
+    if rank == "slack":
+        score = score * (1.0 - np.clip(width[rr, cc] / width_scale, 0.0, 1.0))
+    order = np.argsort(-score, kind="stable")[:num]
+    r0, c0, s = _square_crop(*image_shape)
+    scale = s / size
+    return [
+        (
+            (float(rr[i] * scale + r0), float(cc[i] * scale + c0)),
+            float(angle[rr[i], cc[i]]),
+            float(width[rr[i], cc[i]] * scale),
+            float(q[rr[i], cc[i]]),
+        )
+        for i in order
+    ]
+
+
+@dataclasses.dataclass
+class Plan:
+    grasp: RobotGrasp  # the grasp to execute (fitted), base frame
+    center: tuple[float, float]  # (row, col) of its centre in the image
+    angle: float  # rad, image convention
+    length_px: float  # opening in image pixels (fitted)
+    obstruction_m: float  # <= 0: clear
+    candidate: int  # which candidate (network order) it came from
+    turn: float  # rad added to the network's angle
+    checked: int  # candidates examined
+
+
+class GraspPlanner:
+    """Picks the first of a network's grasps the hand can execute (see the module doc)."""
+
+    def __init__(
+        self,
+        hand: HandGeometry = HandGeometry(),
+        turns: tuple[float, ...] = (0.0, math.pi / 12, -math.pi / 12, math.pi / 6, -math.pi / 6),
+        table_z: float = 0.0,
+        num_candidates: int = 40,
+        min_distance: int = 4,
+        threshold: float = 0.1,
+        exclude_m: float = 0.015,
+        exclude_rad: float = math.radians(20),
+    ):
+        self.hand, self.table_z, self.turns = hand, table_z, tuple(turns)
+        self.num_candidates, self.min_distance, self.threshold = (
+            num_candidates,
+            min_distance,
+            threshold,
+        )
+        self.exclude_m, self.exclude_rad = exclude_m, exclude_rad
+        self.failures: list[tuple[np.ndarray, float]] = []
+
+    def reset(self) -> None:
+        """Forget the failed grasps (a new scene, or something was lifted)."""
+        self.failures = []
+
+    def failed(self, grasp: RobotGrasp) -> None:
+        """``grasp`` failed on this scene: do not propose it again."""
+        self.failures.append((np.asarray(grasp.position[:2], np.float64), float(grasp.yaw)))
+
+    def _excluded(self, g: RobotGrasp) -> bool:
+        for xy, yaw in self.failures:
+            d_yaw = abs((g.yaw - yaw + math.pi / 2) % math.pi - math.pi / 2)
+            if np.linalg.norm(g.position[:2] - xy) < self.exclude_m and d_yaw < self.exclude_rad:
+                return True
+        return False
+
+    def plan(
+        self,
+        grasps: PixelGrasps,
+        depth: np.ndarray,
+        camera: CameraModel,
+        rank: str = "quality",
+        width_scale: float = 150.0,
+    ) -> Plan | None:
+        """A network's output (``GraspPredictor.predict``) and the frame's depth (H, W) metres
+        -> the grasp to execute, or None where the network proposes nothing with depth."""
+        height = height_map(depth, camera)
+        cands = map_candidates(
+            grasps,
+            depth.shape,
+            self.num_candidates,
+            self.min_distance,
+            self.threshold,
+            rank,
+            width_scale,
+        )
+        best = None
+        checked = 0
+        for i, (center, angle, length, q) in enumerate(cands):
+            for turn in self.turns:
+                checked += 1
+                a = (angle + turn + math.pi / 2) % math.pi - math.pi / 2
+                one = pixel_grasp(center, a, length, quality=q)
+                try:
+                    g = _to_robot(one, depth, camera)
+                except ValueError:
+                    break  # no depth at this centre: no turn has any
+                fitted = fit_grasp(g, height, camera, self.hand, self.table_z)
+                if fitted is None or self._excluded(fitted):
+                    continue
+                excess = obstruction(fitted, height, camera, self.hand, self.table_z)
+                plan = _plan(fitted, camera, a, excess, i, turn, checked)
+                if excess <= 0:
+                    return plan
+                if best is None or excess < best.obstruction_m:
+                    best = plan
+        if best is None and cands:  # nothing fits: the network's first grasp as it is
+            center, angle, length, q = cands[0]
+            try:
+                g = _to_robot(pixel_grasp(center, angle, length, quality=q), depth, camera)
+            except ValueError:
+                return None
+            excess = obstruction(g, height, camera, self.hand, self.table_z)
+            best = _plan(g, camera, angle, excess, 0, 0.0, checked)
+        if best is not None:
+            best.checked = checked
+        return best
+
+
+def pixel_grasp(center, angle: float, length: float, width: float = 20.0, quality=1.0):
+    """One grasp rectangle in pixels -> ``PixelGrasps`` (what ``predict`` returns)."""
+    from hmt_jax.grasp.geometry import grasp_to_points
+
+    c = np.asarray(center, np.float64)[None]
+    corners = grasp_to_points(c, np.array([angle]), np.array([length]), np.array([width]))
+    return PixelGrasps(
+        center=c,
+        angle=np.array([angle]),
+        length=np.array([length]),
+        width=np.array([width]),
+        quality=np.array([quality]),
+        corners=np.asarray(corners, np.float64),
+        maps={},
+    )
+
+
+def _to_robot(one: PixelGrasps, depth, camera) -> RobotGrasp:
+    from hmt_jax.predict import GraspPredictor
+
+    return GraspPredictor.to_robot(one, depth, camera)[0]
+
+
+def _plan(g: RobotGrasp, camera, angle, excess, i, turn, checked) -> Plan:
+    rows, cols = world_to_pixel(np.asarray(g.position, np.float64)[None], camera)
+    # Opening in pixels at the grasp's depth (the same scale to_robot used).
+    length_px = g.opening_m * camera.fx / g.depth_m if g.depth_m > 0 else 0.0
+    return Plan(g, (float(rows[0]), float(cols[0])), angle, float(length_px), excess, i, turn,
+                checked)  # fmt: skip

@@ -1,0 +1,192 @@
+"""hmt_jax.planning: a network's grasps fitted to the depth image and checked for the hand's
+clearance, on rendered height fields (numpy only, no physics)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hmt_jax.planning import (
+    GraspPlanner,
+    HandGeometry,
+    fit_grasp,
+    height_map,
+    map_candidates,
+    obstruction,
+    pixel_grasp,
+    world_to_pixel,
+)
+from hmt_jax.predict import CameraModel, GraspPredictor, PixelGrasps
+
+CAM_H = 0.75  # camera above the table, metres
+F = 500.0  # px
+SIZE = 400  # square image
+PX_M = CAM_H / F  # metres per pixel at the table (1.5 mm)
+
+
+def camera() -> CameraModel:
+    """Looking straight down from CAM_H: columns along +x, rows along -y (the simulator's)."""
+    T = np.array([[1, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, CAM_H], [0, 0, 0, 1]], np.float64)
+    c = SIZE / 2 - 0.5
+    return CameraModel(fx=F, fy=F, cx=c, cy=c, cam_to_base=T)
+
+
+def scene(*boxes) -> np.ndarray:
+    """Depth (SIZE, SIZE) of boxes (x, y, size_x, size_y, height) metres on a table at z = 0
+    (the boxes' walls are vertical: each pixel sees the tallest box above its table point)."""
+    cam = camera()
+    rows, cols = np.mgrid[0:SIZE, 0:SIZE].astype(np.float64)
+    x = (cols - cam.cx) * PX_M
+    y = -(rows - cam.cy) * PX_M
+    z = np.zeros((SIZE, SIZE))
+    for bx, by, sx, sy, h in boxes:
+        inside = (np.abs(x - bx) <= sx / 2) & (np.abs(y - by) <= sy / 2)
+        z = np.where(inside, np.maximum(z, h), z)
+    return (CAM_H - z).astype(np.float32)
+
+
+def robot_grasp(depth, x, y, yaw, opening_m):
+    """The grasp at world (x, y) closing along ``yaw`` through the predictor's deprojection."""
+    cam = camera()
+    r, c = world_to_pixel(np.array([[x, y, 0.0]]), cam)
+    # Image angles run anti-clockwise with rows pointing down: world yaw maps to the same angle.
+    length = opening_m * F / CAM_H
+    return GraspPredictor.to_robot(pixel_grasp((r[0], c[0]), yaw, length), depth, cam)[0]
+
+
+def test_height_map_and_world_to_pixel_invert_each_other():
+    depth = scene((0.02, -0.03, 0.04, 0.06, 0.05))
+    cam = camera()
+    h = height_map(depth, cam)
+    r, c = world_to_pixel(np.array([[0.02, -0.03, 0.05]]), cam)
+    assert h[int(round(r[0])), int(round(c[0]))] == pytest.approx(0.05, abs=1e-6)
+    assert np.nanmin(h) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_fit_centres_and_opens_on_the_object_between_the_fingers():
+    """A grasp 1 cm off a 4 cm box's centre, opened to 12 cm: the fit moves it onto the box
+    and opens it to the box's 4 cm across the closing direction."""
+    depth = scene((0.0, 0.0, 0.04, 0.08, 0.05))
+    g = robot_grasp(depth, 0.01, 0.0, 0.0, 0.12)  # closing along x, across the 4 cm side
+    fitted = fit_grasp(g, height_map(depth, camera()), camera())
+    assert fitted.position[0] == pytest.approx(0.0, abs=2 * PX_M)
+    assert fitted.position[2] == pytest.approx(0.05, abs=1e-3)
+    assert fitted.opening_m == pytest.approx(0.04, abs=3 * PX_M)
+
+
+def test_fit_refuses_a_grasp_on_bare_table_and_one_wider_than_the_stroke():
+    depth = scene((0.0, 0.0, 0.04, 0.08, 0.05))
+    height = height_map(depth, camera())
+    assert fit_grasp(robot_grasp(depth, 0.08, 0.0, 0.0, 0.05), height, camera()) is None
+    wide = scene((0.0, 0.0, 0.13, 0.05, 0.05))  # 13 cm + the 2 cm margin > 14 cm stroke
+    g = robot_grasp(wide, 0.0, 0.0, 0.0, 0.1)
+    assert fit_grasp(g, height_map(wide, camera()), camera()) is None
+    # The same object closed across its 5 cm side fits.
+    g = robot_grasp(wide, 0.0, 0.0, math.pi / 2, 0.1)
+    assert fit_grasp(g, height_map(wide, camera()), camera()).opening_m == pytest.approx(
+        0.05, abs=3 * PX_M
+    )
+
+
+def test_obstruction_sees_a_neighbour_under_a_finger_and_a_taller_one_under_the_palm():
+    hand = HandGeometry()
+    target = (0.0, 0.0, 0.04, 0.06, 0.05)
+    free = scene(target)
+    g = fit_grasp(robot_grasp(free, 0.0, 0.0, 0.0, 0.05), height_map(free, camera()), camera())
+    assert obstruction(g, height_map(free, camera()), camera(), hand) <= 0
+    # A box 1.5 cm beside the target, where a finger goes down (closing along x).
+    finger = scene(target, (0.02 + 0.015 + 0.01, 0.0, 0.02, 0.06, 0.05))
+    assert obstruction(g, height_map(finger, camera()), camera(), hand) > 0.02
+    # A taller box under the palm (it spans 20 cm along the closing direction), beyond the
+    # fingers.
+    palm = scene(target, (0.08, 0.0, 0.02, 0.04, 0.12))
+    excess = obstruction(g, height_map(palm, camera()), camera(), hand)
+    # pad 3 cm below the 5 cm top, palm underside 3.9 cm above the pad: 12 - 5.9 cm.
+    assert excess == pytest.approx(0.12 - (0.05 - 0.03 + 0.039), abs=1e-3)
+
+
+def _maps(depth, peaks):
+    """Network-resolution maps (S = 100, over the whole square image) with Gaussian quality
+    peaks at world points: peaks [(x, y, angle, opening_m, q)]."""
+    cam = camera()
+    S = 100
+    scale = SIZE / S
+    rr, cc = np.mgrid[0:S, 0:S].astype(np.float64)
+    q = np.zeros((S, S))
+    angle = np.zeros((S, S))
+    width = np.zeros((S, S))
+    for x, y, a, opening, quality in peaks:
+        r, c = world_to_pixel(np.array([[x, y, 0.0]]), cam)
+        bump = quality * np.exp(-((rr - r[0] / scale) ** 2 + (cc - c[0] / scale) ** 2) / 8)
+        here = bump > q
+        q = np.maximum(q, bump)
+        angle[here] = a
+        width[here] = opening * F / CAM_H / scale
+    g = PixelGrasps(
+        center=np.zeros((0, 2)),
+        angle=np.zeros(0),
+        length=np.zeros(0),
+        width=np.zeros(0),
+        quality=np.zeros(0),
+        corners=np.zeros((0, 4, 2)),
+        maps={"q": q.astype(np.float32), "angle": angle, "width": width},
+    )
+    return g
+
+
+def test_map_candidates_are_the_peaks_in_image_pixels_in_quality_or_slack_order():
+    depth = scene()
+    g = _maps(depth, [(0.0, 0.0, 0.3, 0.40, 0.9), (0.1, 0.05, -0.2, 0.02, 0.6)])
+    cands = map_candidates(g, depth.shape, num=5)
+    assert len(cands) == 2
+    (r, c), a, length, q = cands[0]
+    r_true, c_true = world_to_pixel(np.array([[0.0, 0.0, 0.0]]), camera())
+    assert abs(r - r_true[0]) <= 4 and abs(c - c_true[0]) <= 4  # one network pixel is 4 px
+    assert a == pytest.approx(0.3) and q == pytest.approx(0.9, abs=0.01)
+    assert length == pytest.approx(0.40 * F / CAM_H, rel=1e-6)
+    # Slack is counted in network pixels (100 over the image's 400): the narrow grasp
+    # (0.6 x (1 - 6.7 / 150)) beats the wide one (0.9 x (1 - 66.7 / 150)).
+    slack = map_candidates(g, depth.shape, num=5, rank="slack")
+    assert slack[0][3] == pytest.approx(0.6, abs=0.05)  # the peak pixel, off the bump centre
+
+
+def test_planner_skips_the_blocked_peak_for_a_clear_one_and_remembers_failures():
+    """The best peak's finger would land on a neighbour; the planner executes the second
+    peak, fitted; after that fails it moves on, and forgets once something was lifted."""
+    a = (-0.08, 0.0, 0.04, 0.06, 0.05)
+    a_neighbour = (-0.08 + 0.045, 0.0, 0.02, 0.06, 0.06)
+    b = (0.10, 0.05, 0.03, 0.05, 0.04)
+    depth = scene(a, a_neighbour, b)
+    g = _maps(depth, [(-0.08, 0.0, 0.0, 0.06, 0.9), (0.10, 0.05, 0.0, 0.1, 0.7)])
+    planner = GraspPlanner(turns=(0.0,))
+    plan = planner.plan(g, depth, camera())
+    assert plan.candidate == 1 and plan.obstruction_m <= 0
+    assert plan.grasp.position[0] == pytest.approx(0.10, abs=2 * PX_M)
+    assert plan.grasp.opening_m == pytest.approx(0.03, abs=3 * PX_M)
+    planner.failed(plan.grasp)
+    again = planner.plan(g, depth, camera())
+    assert again.candidate != 1 or again.obstruction_m > 0  # not the failed grasp again
+    planner.reset()
+    assert planner.plan(g, depth, camera()).candidate == 1
+
+
+def test_planner_turns_the_network_angle_to_clear_a_neighbour():
+    """Closing along x is blocked by a neighbour on the +x side; 30 degrees turned is free."""
+    target = (0.0, 0.0, 0.04, 0.04, 0.05)
+    neighbour = (0.05, 0.0, 0.02, 0.02, 0.05)
+    depth = scene(target, neighbour)
+    g = _maps(depth, [(0.0, 0.0, 0.0, 0.05, 0.9)])
+    plan = GraspPlanner().plan(g, depth, camera())
+    assert plan.obstruction_m <= 0 and plan.turn != 0.0
+    assert fit_grasp(plan.grasp, height_map(depth, camera()), camera()) is not None
+
+
+def test_planner_without_any_fit_returns_the_network_grasp_and_none_without_peaks():
+    depth = scene()  # an empty table: every peak is on bare table
+    g = _maps(depth, [(0.0, 0.0, 0.4, 0.05, 0.9)])
+    plan = GraspPlanner().plan(g, depth, camera())
+    assert plan.candidate == 0 and plan.turn == 0.0 and plan.angle == pytest.approx(0.4)
+    empty = _maps(depth, [])
+    assert GraspPlanner().plan(empty, depth, camera()) is None
