@@ -130,6 +130,32 @@ def obstruction(
     return worst
 
 
+def _run(height, camera, xy, direction, level, half_band, within, reach, step):
+    """Along ``xy + t direction`` (t in [-reach, reach] m), the contiguous stretch where the
+    scene under a band ``half_band`` m either side rises above ``level``, nearest ``t = 0``
+    within ``|t| <= within`` -> (t_lo, t_hi) m; None if nothing is there or the stretch
+    reaches ``reach``."""
+    t = np.arange(-reach, reach + 1e-9, step)  # (T,)
+    normal = np.array([-direction[1], direction[0]])
+    across = np.linspace(-half_band, half_band, 5)  # (5,)
+    pts = np.asarray(xy)[:2] + t[:, None, None] * direction + across[None, :, None] * normal
+    pts = np.concatenate([pts.reshape(-1, 2), np.full((pts.size // 2, 1), level)], axis=1)
+    prof = _heights_at(pts, height, camera).reshape(len(t), len(across))
+    occupied = np.nanmax(np.where(np.isnan(prof), -np.inf, prof), axis=1) > level  # (T,)
+    mid = len(t) // 2
+    hits = np.nonzero(occupied & (np.abs(t) <= max(within, step)))[0]
+    if hits.size == 0:
+        return None
+    lo = hi = int(hits[np.argmin(np.abs(hits - mid))])
+    while lo > 0 and occupied[lo - 1]:
+        lo -= 1
+    while hi < len(t) - 1 and occupied[hi + 1]:
+        hi += 1
+    if lo == 0 or hi == len(t) - 1:
+        return None
+    return float(t[lo]), float(t[hi])
+
+
 def fit_grasp(
     g: RobotGrasp,
     height: np.ndarray,
@@ -141,47 +167,41 @@ def fit_grasp(
     """``g`` centred on, and opened to, what lies between its fingers at pad level; None if
     nothing does (they would close on bare table) or it is wider than the stroke allows.
 
-    Along the closing line through ``g``, a point is occupied where the scene under a
-    finger's width rises above the fingertips; the contiguous occupied run nearest the centre
-    within ``g``'s opening is what the fingers must close around."""
+    At the pads' level (3 mm above the fingertips), along the closing line through ``g``,
+    the stretch where the scene under a finger's width rises above it, nearest the centre
+    within ``g``'s opening, is what the fingers close around: the grasp is centred on it and
+    opened to it. Then it is centred across the closing line too, where the object's extent
+    there is at most twice the opening (a can's chord becomes its diameter, a brick's corner
+    its middle; a long object keeps its place along itself), and refitted."""
     surface = _heights_at(np.asarray(g.position, np.float64)[None], height, camera)[0]
     z = float(g.position[2]) if not np.isfinite(surface) else float(surface)
-    pad_z = hand.pad_z(z, table_z)
-    tip = pad_z - hand.finger_below_pad_m
+    level = hand.pad_z(z, table_z) - hand.finger_below_pad_m + 0.003
     u = np.array([math.cos(g.yaw), math.sin(g.yaw)])
     v = np.array([-u[1], u[0]])
     reach = hand.stroke_m / 2 + 0.01
-    t = np.arange(-reach, reach + 1e-9, step_m)  # (T,) along the closing line
-    across = np.linspace(-hand.finger_across_m / 2, hand.finger_across_m / 2, 5)  # (5,)
-    xy = np.asarray(g.position[:2]) + t[:, None, None] * u + across[None, :, None] * v
-    pts = np.concatenate([xy.reshape(-1, 2), np.full((xy.size // 2, 1), tip)], axis=1)
-    prof = _heights_at(pts, height, camera).reshape(len(t), len(across))
-    occupied = np.nanmax(np.where(np.isnan(prof), -np.inf, prof), axis=1) > tip + 0.003  # (T,)
-    # What the fingers, opened as ``g`` says, would close on: the occupied point nearest the
-    # centre within half the opening (at least a step either side).
-    mid = len(t) // 2
-    span = np.abs(t) <= max(g.opening_m / 2, step_m)
-    hits = np.nonzero(occupied & span)[0]
-    if hits.size == 0:
-        return None  # the fingers would close on nothing
-    lo = hi = int(hits[np.argmin(np.abs(hits - mid))])
-    while lo > 0 and occupied[lo - 1]:
-        lo -= 1
-    while hi < len(t) - 1 and occupied[hi + 1]:
-        hi += 1
-    if lo == 0 or hi == len(t) - 1:
-        return None  # occupied beyond the stroke on one side
-    opening = float(t[hi] - t[lo]) + step_m
+    half_band = hand.finger_across_m / 2
+    xy = np.asarray(g.position[:2], np.float64)
+    along = _run(height, camera, xy, u, level, half_band, g.opening_m / 2, reach, step_m)
+    if along is None:
+        return None  # nothing between the fingers, or more than the stroke
+    xy = xy + (along[0] + along[1]) / 2 * u
+    opening = along[1] - along[0] + step_m
+    across = _run(height, camera, xy, v, level, step_m, opening / 2, reach, step_m)
+    if across is not None and across[1] - across[0] <= 2 * opening:
+        xy2 = xy + (across[0] + across[1]) / 2 * v
+        again = _run(height, camera, xy2, u, level, half_band, opening / 2, reach, step_m)
+        if again is not None:
+            xy = xy2 + (again[0] + again[1]) / 2 * u
+            opening = again[1] - again[0] + step_m
     if opening + hand.margin_m > hand.stroke_m:
         return None
-    xy_c = np.asarray(g.position[:2]) + (t[lo] + t[hi]) / 2 * u
-    sz = _heights_at(np.array([[*xy_c, z]]), height, camera)[0]
-    position = np.array([*xy_c, float(sz) if np.isfinite(sz) else z])
+    sz = _heights_at(np.array([[*xy, z]]), height, camera)[0]
+    position = np.array([*xy, float(sz) if np.isfinite(sz) else z])
     T = np.asarray(camera.cam_to_base, np.float64)
     depth_m = float(((position - T[:3, 3]) @ T[:3, :3])[2])
     rows, cols = world_to_pixel(position[None], camera)
     return dataclasses.replace(
-        g, position=position, opening_m=opening, depth_m=depth_m, pixel=(rows[0], cols[0])
+        g, position=position, opening_m=float(opening), depth_m=depth_m, pixel=(rows[0], cols[0])
     )
 
 

@@ -33,27 +33,40 @@ def camera() -> CameraModel:
     return CameraModel(fx=F, fy=F, cx=c, cy=c, cam_to_base=T)
 
 
-def scene(*boxes) -> np.ndarray:
-    """Depth (SIZE, SIZE) of boxes (x, y, size_x, size_y, height) metres on a table at z = 0
-    (the boxes' walls are vertical: each pixel sees the tallest box above its table point)."""
+def _rays(h: float):
+    """World (x, y) (SIZE, SIZE) where each pixel's ray meets the plane z = h."""
     cam = camera()
     rows, cols = np.mgrid[0:SIZE, 0:SIZE].astype(np.float64)
-    x = (cols - cam.cx) * PX_M
-    y = -(rows - cam.cy) * PX_M
+    d = CAM_H - h
+    return (cols - cam.cx) * d / F, -(rows - cam.cy) * d / F
+
+
+def scene(*boxes) -> np.ndarray:
+    """Depth (SIZE, SIZE) of boxes (x, y, size_x, size_y, height) metres on a table at z = 0,
+    seen through the pinhole: a pixel sees the highest top its ray meets (walls ignored)."""
     z = np.zeros((SIZE, SIZE))
     for bx, by, sx, sy, h in boxes:
+        x, y = _rays(h)
         inside = (np.abs(x - bx) <= sx / 2) & (np.abs(y - by) <= sy / 2)
         z = np.where(inside, np.maximum(z, h), z)
     return (CAM_H - z).astype(np.float32)
 
 
+def pixel_of(depth, x, y) -> tuple[float, float, float]:
+    """(row, col) of the pixel that sees the surface above world (x, y), and its height."""
+    z = 0.0
+    for _ in range(2):
+        r, c = world_to_pixel(np.array([[x, y, z]]), camera())
+        z = float(CAM_H - depth[int(round(r[0])), int(round(c[0]))])
+    return float(r[0]), float(c[0]), z
+
+
 def robot_grasp(depth, x, y, yaw, opening_m):
     """The grasp at world (x, y) closing along ``yaw`` through the predictor's deprojection."""
-    cam = camera()
-    r, c = world_to_pixel(np.array([[x, y, 0.0]]), cam)
+    r, c, z = pixel_of(depth, x, y)
     # Image angles run anti-clockwise with rows pointing down: world yaw maps to the same angle.
-    length = opening_m * F / CAM_H
-    return GraspPredictor.to_robot(pixel_grasp((r[0], c[0]), yaw, length), depth, cam)[0]
+    length = opening_m * F / (CAM_H - z)
+    return GraspPredictor.to_robot(pixel_grasp((r, c), yaw, length), depth, camera())[0]
 
 
 def test_height_map_and_world_to_pixel_invert_each_other():
@@ -74,6 +87,22 @@ def test_fit_centres_and_opens_on_the_object_between_the_fingers():
     assert fitted.position[0] == pytest.approx(0.0, abs=2 * PX_M)
     assert fitted.position[2] == pytest.approx(0.05, abs=1e-3)
     assert fitted.opening_m == pytest.approx(0.04, abs=3 * PX_M)
+
+
+def test_fit_turns_a_chord_of_a_can_into_its_diameter():
+    """A grasp 2.5 cm off a 7 cm can's axis, across the closing line: closing there would
+    pinch a chord (the contacts' normals oblique, a slip); the fit moves it onto the axis."""
+    cam = camera()
+    x, y = _rays(0.1)
+    depth = np.where(x**2 + y**2 <= 0.035**2, CAM_H - 0.1, CAM_H).astype(np.float32)
+    g = robot_grasp(depth, 0.0, 0.025, 0.0, 0.06)  # closing along x at y = 2.5 cm
+    fitted = fit_grasp(g, height_map(depth, cam), cam)
+    np.testing.assert_allclose(fitted.position[:2], [0.0, 0.0], atol=2 * PX_M)
+    assert fitted.opening_m == pytest.approx(0.07, abs=3 * PX_M)
+    # Along a long bar the grasp keeps its place: the bar is longer than the opening.
+    bar = scene((0.0, 0.0, 0.03, 0.2, 0.04))
+    g = robot_grasp(bar, 0.0, 0.06, 0.0, 0.05)
+    assert fit_grasp(g, height_map(bar, cam), cam).position[1] == pytest.approx(0.06, abs=PX_M)
 
 
 def test_fit_refuses_a_grasp_on_bare_table_and_one_wider_than_the_stroke():
@@ -110,7 +139,6 @@ def test_obstruction_sees_a_neighbour_under_a_finger_and_a_taller_one_under_the_
 def _maps(depth, peaks):
     """Network-resolution maps (S = 100, over the whole square image) with Gaussian quality
     peaks at world points: peaks [(x, y, angle, opening_m, q)]."""
-    cam = camera()
     S = 100
     scale = SIZE / S
     rr, cc = np.mgrid[0:S, 0:S].astype(np.float64)
@@ -118,8 +146,8 @@ def _maps(depth, peaks):
     angle = np.zeros((S, S))
     width = np.zeros((S, S))
     for x, y, a, opening, quality in peaks:
-        r, c = world_to_pixel(np.array([[x, y, 0.0]]), cam)
-        bump = quality * np.exp(-((rr - r[0] / scale) ** 2 + (cc - c[0] / scale) ** 2) / 8)
+        r, c, _ = pixel_of(depth, x, y)
+        bump = quality * np.exp(-((rr - r / scale) ** 2 + (cc - c / scale) ** 2) / 8)
         here = bump > q
         q = np.maximum(q, bump)
         angle[here] = a
@@ -163,8 +191,11 @@ def test_planner_skips_the_blocked_peak_for_a_clear_one_and_remembers_failures()
     planner = GraspPlanner(turns=(0.0,))
     plan = planner.plan(g, depth, camera())
     assert plan.candidate == 1 and plan.obstruction_m <= 0
-    assert plan.grasp.position[0] == pytest.approx(0.10, abs=2 * PX_M)
-    assert plan.grasp.opening_m == pytest.approx(0.03, abs=3 * PX_M)
+    # Seen from 10 cm off the optical axis, b's top hides ~5 mm beyond its far edge at the
+    # pads' level, which the fit counts as occupied, and the near wall (not drawn here) leaves
+    # ~4 mm of table visible under the top's near edge: the grasp moves out by up to 5 mm.
+    assert 0.10 <= plan.grasp.position[0] <= 0.10 + 0.006
+    assert 0.03 <= plan.grasp.opening_m <= 0.03 + 0.01
     planner.failed(plan.grasp)
     again = planner.plan(g, depth, camera())
     assert again.candidate != 1 or again.obstruction_m > 0  # not the failed grasp again
