@@ -20,8 +20,9 @@ planner turns the network's quality map into grasps the hand can reach:
    ``exclude_rad`` of itself until something was lifted (``GraspPlanner.failed``,
    ``GraspPlanner.reset``).
 
-The first candidate that passes is returned; where none does, the least obstructed one
-(the network's first choice if nothing fits at all), so a policy always acts.
+The first candidate that passes is returned; where none does, the least obstructed one;
+where nothing fits at all (every candidate on bare table, wider than the stroke, or tried
+and failed), None: the hand has nothing to grasp.
 
 Coordinates: the camera model's base frame with the table top at ``table_z`` (the
 simulator's world has it at 0).
@@ -303,7 +304,7 @@ class GraspPlanner:
         width_scale: float = 150.0,
     ) -> Plan | None:
         """A network's output (``GraspPredictor.predict``) and the frame's depth (H, W) metres
-        -> the grasp to execute, or None where the network proposes nothing with depth."""
+        -> the grasp to execute, or None where no candidate fits (see the module doc)."""
         height = height_map(depth, camera)
         cands = map_candidates(
             grasps,
@@ -334,14 +335,6 @@ class GraspPlanner:
                     return plan
                 if best is None or excess < best.obstruction_m:
                     best = plan
-        if best is None and cands:  # nothing fits: the network's first grasp as it is
-            center, angle, length, q = cands[0]
-            try:
-                g = _to_robot(pixel_grasp(center, angle, length, quality=q), depth, camera)
-            except ValueError:
-                return None
-            excess = obstruction(g, height, camera, self.hand, self.table_z)
-            best = _plan(g, camera, angle, excess, 0, 0.0, checked)
         if best is not None:
             best.checked = checked
         return best

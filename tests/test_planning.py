@@ -214,10 +214,17 @@ def test_planner_turns_the_network_angle_to_clear_a_neighbour():
     assert fit_grasp(plan.grasp, height_map(depth, camera()), camera()) is not None
 
 
-def test_planner_without_any_fit_returns_the_network_grasp_and_none_without_peaks():
+def test_planner_proposes_nothing_where_nothing_fits_and_the_least_obstructed_if_blocked():
     depth = scene()  # an empty table: every peak is on bare table
-    g = _maps(depth, [(0.0, 0.0, 0.4, 0.05, 0.9)])
-    plan = GraspPlanner().plan(g, depth, camera())
-    assert plan.candidate == 0 and plan.turn == 0.0 and plan.angle == pytest.approx(0.4)
-    empty = _maps(depth, [])
-    assert GraspPlanner().plan(empty, depth, camera()) is None
+    assert GraspPlanner().plan(_maps(depth, [(0.0, 0.0, 0.4, 0.05, 0.9)]), depth, camera()) is None
+    assert GraspPlanner().plan(_maps(depth, []), depth, camera()) is None
+    # A box wider than the stroke both ways: nothing fits either.
+    flat = scene((0.0, 0.0, 0.16, 0.2, 0.06))
+    assert GraspPlanner().plan(_maps(flat, [(0.0, 0.0, 0.0, 0.1, 0.9)]), flat, camera()) is None
+    # A box walled in by taller ones on every side: it fits, nothing is clear, the least
+    # obstructed grasp is proposed with its obstruction.
+    walls = [(0.0, 0.05, 0.2, 0.02, 0.15), (0.0, -0.05, 0.2, 0.02, 0.15)]
+    walls += [(0.05, 0.0, 0.02, 0.08, 0.15), (-0.05, 0.0, 0.02, 0.08, 0.15)]
+    boxed = scene((0.0, 0.0, 0.03, 0.03, 0.05), *walls)
+    plan = GraspPlanner().plan(_maps(boxed, [(0.0, 0.0, 0.0, 0.04, 0.9)]), boxed, camera())
+    assert plan is not None and plan.obstruction_m > 0.05
