@@ -1,18 +1,47 @@
 """The inference function the exports trace, and the meta that describes it to a loader.
 
+``network_input`` makes the network's input from images (the normalisation the exports'
+meta describe, ``normalisation_info``; training, evaluation and the predictor share it).
 ``inference_fn(model)`` is image -> {"q", "angle", "width", "grasps", "corners"} (network,
 then ``hmt_jax.grasp_jax``'s post-processing and top-k), traced by the ``.hmt`` export
 (``hmt_jax.export``), the ONNX export (``hmt_jax.export_onnx``) and
 ``hmt_jax.predict.GraspPredictor``. ``model_meta`` is the part of the exports' meta they
 share. Both export modules import it (and not each other); flax and the post-processing are
-imported only when ``inference_fn`` is called, so importing this costs nothing.
+imported only when ``inference_fn`` is called, so importing this costs numpy only.
 """
 
 from __future__ import annotations
 
-from hmt_jax.config import WIDTH_SCALE
+import numpy as np
+
+from hmt_jax.config import MODALITY_CHANNELS, WIDTH_SCALE
 
 FORMAT_VERSION = 1
+
+
+def normalise_depth(depth: np.ndarray) -> np.ndarray:
+    """(H, W) metres -> depth minus its mean, clipped to [-1, 1] (GR-ConvNet)."""
+    d = depth.astype(np.float32)
+    return np.clip(d - d.mean(), -1.0, 1.0)
+
+
+def normalise_rgb(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 -> float32 / 255 minus its mean over all pixels and channels."""
+    x = rgb.astype(np.float32) / 255.0
+    return x - x.mean()
+
+
+def network_input(rgb: np.ndarray, depth: np.ndarray, modality: str) -> np.ndarray:
+    """Warped rgb (S, S, 3) uint8 and depth (S, S) -> (S, S, C) float32, channels depth, R, G, B
+    (what ``normalisation_info`` describes; training, evaluation and the predictor share it)."""
+    if modality not in MODALITY_CHANNELS:
+        raise ValueError(f"modality {modality!r}: choose from {tuple(MODALITY_CHANNELS)}")
+    parts = []
+    if "d" in modality:
+        parts.append(normalise_depth(depth)[..., None])
+    if "rgb" in modality:
+        parts.append(normalise_rgb(rgb))
+    return np.concatenate(parts, axis=-1)
 
 
 def normalisation_info(modality: str) -> dict:

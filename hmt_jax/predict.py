@@ -222,7 +222,7 @@ class GraspPredictor:
     def preprocess(self, rgb=None, depth=None, depth_scale: float | None = None):
         """-> (network input (1, S, S, C), (r0, c0, side)) from the full-size images
         (checked by ``check_rgb`` / ``check_depth``)."""
-        from hmt_jax.data.transforms import network_input
+        from hmt_jax.inference import network_input
 
         ref = rgb if rgb is not None else depth
         if ref is None:

@@ -27,7 +27,6 @@ import dataclasses
 import importlib
 import inspect
 import logging
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -36,8 +35,6 @@ from etils import epath
 
 log = logging.getLogger(__name__)
 
-REPO = Path(__file__).resolve().parents[2]
-DATA_DIR = REPO / "data"  # the builders' folder in the repository
 BUILDERS = ("synthetic_grasp", "cornell", "jacquard", "ocid_grasp", "sim_grasp")
 DEFAULT_SPLIT = "train"  # every builder writes one split; train/val come from hmt_jax.data.splits
 
@@ -175,19 +172,13 @@ class BuildSummary:
 
 
 def builder_class(name: str) -> type:
-    """The ``Builder`` of ``data/<name>/<name>_dataset_builder.py`` (registers it with tfds)."""
+    """The ``Builder`` of ``data/<name>/<name>_dataset_builder.py`` (registers it with tfds).
+
+    The repository's ``data/`` folder is installed as the package ``hmt_jax.datasets``
+    (pyproject.toml), so the builders load the same way from a clone and from a wheel."""
     if name not in BUILDERS:
         raise ValueError(f"unknown dataset {name!r}: choose from {BUILDERS}")
-    if str(REPO) not in sys.path:
-        sys.path.insert(0, str(REPO))
-    pkg = sys.modules.get("data") or importlib.import_module("data")
-    pkg_file = getattr(pkg, "__file__", None)
-    if pkg_file is None or Path(pkg_file).resolve().parent != DATA_DIR:
-        raise ImportError(
-            f"the top-level module 'data' resolves to {pkg_file or pkg}, not the builders' folder "
-            f"{DATA_DIR}; another package named 'data' shadows it"
-        )
-    module = importlib.import_module(f"data.{name}.{name}_dataset_builder")
+    module = importlib.import_module(f"hmt_jax.datasets.{name}.{name}_dataset_builder")
     return module.Builder
 
 

@@ -44,7 +44,8 @@ import dataclasses
 import cv2
 import numpy as np
 
-from hmt_jax.config import MODALITY_CHANNELS as MODALITIES  # modality -> channels
+from hmt_jax.config import MODALITY_CHANNELS as MODALITIES  # noqa: F401 (modality -> channels)
+from hmt_jax.inference import network_input, normalise_depth, normalise_rgb  # noqa: F401
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,30 +149,6 @@ def warp(img: np.ndarray, affine: np.ndarray, size: int) -> np.ndarray:
     return cv2.warpAffine(
         img, affine, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
     )
-
-
-def normalise_depth(depth: np.ndarray) -> np.ndarray:
-    """(H, W) metres -> depth minus its mean, clipped to [-1, 1] (GR-ConvNet)."""
-    d = depth.astype(np.float32)
-    return np.clip(d - d.mean(), -1.0, 1.0)
-
-
-def normalise_rgb(rgb: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8 -> float32 / 255 minus its mean over all pixels and channels."""
-    x = rgb.astype(np.float32) / 255.0
-    return x - x.mean()
-
-
-def network_input(rgb: np.ndarray, depth: np.ndarray, modality: str) -> np.ndarray:
-    """Warped rgb (S, S, 3) uint8 and depth (S, S) -> (S, S, C) float32, channels depth, R, G, B."""
-    if modality not in MODALITIES:
-        raise ValueError(f"modality {modality!r}: choose from {tuple(MODALITIES)}")
-    parts = []
-    if "d" in modality:
-        parts.append(normalise_depth(depth)[..., None])
-    if "rgb" in modality:
-        parts.append(normalise_rgb(rgb))
-    return np.concatenate(parts, axis=-1)
 
 
 def apply(
