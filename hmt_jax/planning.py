@@ -7,15 +7,16 @@ taller neighbour, and the deterministic loop repeats that grasp on the unchanged
 planner turns the network's quality map into grasps the hand can reach:
 
 1. **Candidates**: the quality map's local maxima (``min_distance`` apart, above
-   ``threshold``), in the network's order, each with the angle the network predicts there and
-   a few turns of it (``turns``).
+   ``threshold``), in the network's order, each with the angle the network predicts there,
+   then turned from it (``TURNS``).
 2. **Fit** (``fit_grasp``): along the closing line through the candidate, the scene's height
    at the finger pads' level gives the contiguous extent of what lies between the fingers;
    the grasp is centred on it and opened to it. A candidate whose centre is on the table (an
    empty close) or whose extent exceeds the stroke is dropped.
 3. **Clearance** (``obstruction``): the fingers' and the palm's footprints at the fitted
    grasp (the hand's dimensions, ``HandGeometry``) must reach their depth without meeting the
-   scene.
+   scene; where they do not, shallower grips (``grips``: the pads 2 and 1.5 cm below the
+   surface instead of the hand's 3) are fitted and checked (a box lying on another).
 4. **Memory**: a grasp that failed on a scene is not proposed again within ``exclude_m`` /
    ``exclude_rad`` of itself until something was lifted (``GraspPlanner.failed``,
    ``GraspPlanner.reset``).
@@ -89,13 +90,33 @@ def _heights_at(xyz: np.ndarray, height: np.ndarray, camera: CameraModel) -> np.
     return out
 
 
-def _box_points(centre_xy, u, v, offset, size_u, size_v, z, step) -> np.ndarray:
-    """Grid points (N, 3) of a box ``size_u`` x ``size_v`` centred ``offset`` along ``u``."""
-    a = np.arange(-size_u / 2, size_u / 2 + 1e-9, step) + offset
-    b = np.arange(-size_v / 2, size_v / 2 + 1e-9, step)
-    aa, bb = np.meshgrid(a, b, indexing="ij")
-    xy = np.asarray(centre_xy)[:2] + aa.reshape(-1, 1) * u + bb.reshape(-1, 1) * v
-    return np.concatenate([xy, np.full((len(xy), 1), z)], axis=1)
+def hand_boxes(hand: HandGeometry, opening_m: float, pad_z: float) -> list[tuple]:
+    """The hand's footprint for a grasp opened to ``opening_m`` (+ the margin) with its pads
+    at ``pad_z``: boxes ``(offset along the closing direction, size along it, size across,
+    the height the scene must stay below)``, metres; 3 mm added along the closing direction
+    on each side, what the hand brushes past on the way down."""
+    opening = min(opening_m + hand.margin_m, hand.stroke_m)
+    finger_at = opening / 2 + hand.finger_out_m / 2
+    tip = pad_z - hand.finger_below_pad_m
+    boxes = [(s * finger_at, hand.finger_out_m + 0.006, hand.finger_across_m, tip) for s in (1, -1)]
+    boxes.append(
+        (0.0, hand.palm_along_m + 0.006, hand.palm_across_m, pad_z + hand.palm_above_pad_m)
+    )
+    return boxes
+
+
+def box_points(centre_xy, u, boxes, step: float) -> list[tuple[np.ndarray, float]]:
+    """``hand_boxes`` about ``centre_xy`` (2,) with the closing direction ``u`` (2,) ->
+    [(grid points (N, 2), height limit)] spaced ``step`` (the same units)."""
+    v = np.array([-u[1], u[0]])
+    out = []
+    for offset, size_u, size_v, limit in boxes:
+        a = np.arange(-size_u / 2, size_u / 2 + 1e-9, step) + offset
+        b = np.arange(-size_v / 2, size_v / 2 + 1e-9, step)
+        aa, bb = np.meshgrid(a, b, indexing="ij")
+        out.append((np.asarray(centre_xy)[:2] + aa.reshape(-1, 1) * u + bb.reshape(-1, 1) * v,
+                    limit))  # fmt: skip
+    return out
 
 
 def obstruction(
@@ -109,21 +130,10 @@ def obstruction(
     """How far (m) the scene rises above the fingertips or the palm at grasp ``g`` (opened to
     ``g.opening_m`` + the margin); <= 0: the hand reaches its depth without touching."""
     pad_z = hand.pad_z(float(g.position[2]), table_z)
-    opening = min(g.opening_m + hand.margin_m, hand.stroke_m)
     u = np.array([math.cos(g.yaw), math.sin(g.yaw)])  # closing direction, base frame
-    v = np.array([-u[1], u[0]])
-    finger_at = opening / 2 + hand.finger_out_m / 2
-    # 3 mm beyond each side along the closing line: what the hand brushes past on the way down.
-    boxes = [
-        (s * finger_at, hand.finger_out_m + 0.006, hand.finger_across_m,
-         pad_z - hand.finger_below_pad_m)
-        for s in (1.0, -1.0)
-    ]  # fmt: skip
-    palm_z = pad_z + hand.palm_above_pad_m
-    boxes.append((0.0, hand.palm_along_m + 0.006, hand.palm_across_m, palm_z))
     worst = -np.inf
-    for offset, size_u, size_v, limit in boxes:
-        pts = _box_points(g.position, u, v, offset, size_u, size_v, limit, sample_m)
+    for xy, limit in box_points(g.position, u, hand_boxes(hand, g.opening_m, pad_z), sample_m):
+        pts = np.concatenate([xy, np.full((len(xy), 1), limit)], axis=1)
         below = _heights_at(pts, height, camera)
         below = below[np.isfinite(below)]
         if below.size:
@@ -164,9 +174,14 @@ def fit_grasp(
     hand: HandGeometry = HandGeometry(),
     table_z: float = 0.0,
     step_m: float = 0.0015,
+    grip_m: float | None = None,
 ) -> RobotGrasp | None:
     """``g`` centred on, and opened to, what lies between its fingers at pad level; None if
     nothing does (they would close on bare table) or it is wider than the stroke allows.
+
+    The pads close ``grip_m`` below the surface at ``g`` (default: the hand's
+    ``finger_depth_m``; never lower than its floor above the table); the returned position's
+    z is where the executor, which goes ``finger_depth_m`` below it, puts them there.
 
     At the pads' level (3 mm above the fingertips), along the closing line through ``g``,
     the stretch where the scene under a finger's width rises above it, nearest the centre
@@ -176,7 +191,9 @@ def fit_grasp(
     its middle; a long object keeps its place along itself), and refitted."""
     surface = _heights_at(np.asarray(g.position, np.float64)[None], height, camera)[0]
     z = float(g.position[2]) if not np.isfinite(surface) else float(surface)
-    level = hand.pad_z(z, table_z) - hand.finger_below_pad_m + 0.003
+    grip = hand.finger_depth_m if grip_m is None else grip_m
+    pad = max(z - grip, table_z + hand.floor_m)
+    level = pad - hand.finger_below_pad_m + 0.003
     u = np.array([math.cos(g.yaw), math.sin(g.yaw)])
     v = np.array([-u[1], u[0]])
     reach = hand.stroke_m / 2 + 0.01
@@ -196,8 +213,7 @@ def fit_grasp(
             opening = again[1] - again[0] + step_m
     if opening + hand.margin_m > hand.stroke_m:
         return None
-    sz = _heights_at(np.array([[*xy, z]]), height, camera)[0]
-    position = np.array([*xy, float(sz) if np.isfinite(sz) else z])
+    position = np.array([*xy, pad + hand.finger_depth_m])
     T = np.asarray(camera.cam_to_base, np.float64)
     depth_m = float(((position - T[:3, 3]) @ T[:3, :3])[2])
     rows, cols = world_to_pixel(position[None], camera)
@@ -257,13 +273,19 @@ class Plan:
     checked: int  # candidates examined
 
 
+# Tried in this order on each candidate: the network's angle, then turned by 15, 30, 60 and 90
+# degrees (a can pressed against a box is free only along the box's edge).
+TURNS = tuple(math.radians(a) for a in (0, 15, -15, 30, -30, 60, -60, 90))
+
+
 class GraspPlanner:
     """Picks the first of a network's grasps the hand can execute (see the module doc)."""
 
     def __init__(
         self,
         hand: HandGeometry = HandGeometry(),
-        turns: tuple[float, ...] = (0.0, math.pi / 12, -math.pi / 12, math.pi / 6, -math.pi / 6),
+        turns: tuple[float, ...] = TURNS,
+        grips: tuple[float | None, ...] = (None, 0.02, 0.015),
         table_z: float = 0.0,
         num_candidates: int = 40,
         min_distance: int = 4,
@@ -271,7 +293,7 @@ class GraspPlanner:
         exclude_m: float = 0.015,
         exclude_rad: float = math.radians(20),
     ):
-        self.hand, self.table_z, self.turns = hand, table_z, tuple(turns)
+        self.hand, self.table_z, self.turns, self.grips = hand, table_z, tuple(turns), grips
         self.num_candidates, self.min_distance, self.threshold = (
             num_candidates,
             min_distance,
@@ -326,15 +348,16 @@ class GraspPlanner:
                     g = _to_robot(one, depth, camera)
                 except ValueError:
                     break  # no depth at this centre: no turn has any
-                fitted = fit_grasp(g, height, camera, self.hand, self.table_z)
-                if fitted is None or self._excluded(fitted):
-                    continue
-                excess = obstruction(fitted, height, camera, self.hand, self.table_z)
-                plan = _plan(fitted, camera, a, excess, i, turn, checked)
-                if excess <= 0:
-                    return plan
-                if best is None or excess < best.obstruction_m:
-                    best = plan
+                for grip in self.grips:
+                    fitted = fit_grasp(g, height, camera, self.hand, self.table_z, grip_m=grip)
+                    if fitted is None or self._excluded(fitted):
+                        continue
+                    excess = obstruction(fitted, height, camera, self.hand, self.table_z)
+                    plan = _plan(fitted, camera, a, excess, i, turn, checked)
+                    if excess <= 0:
+                        return plan
+                    if best is None or excess < best.obstruction_m:
+                        best = plan
         if best is not None:
             best.checked = checked
         return best

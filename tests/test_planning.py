@@ -228,3 +228,17 @@ def test_planner_proposes_nothing_where_nothing_fits_and_the_least_obstructed_if
     boxed = scene((0.0, 0.0, 0.03, 0.03, 0.05), *walls)
     plan = GraspPlanner().plan(_maps(boxed, [(0.0, 0.0, 0.0, 0.04, 0.9)]), boxed, camera())
     assert plan is not None and plan.obstruction_m > 0.05
+
+
+def test_planner_grips_shallower_where_full_depth_would_put_the_fingers_on_a_support():
+    """A 3 cm box lying on a 6 cm box too wide to grasp: 3 cm deep the fingertips meet the
+    support, 2 cm deep they clear it (tips at 6.3 cm); the executor's 3 cm descent from the
+    returned z puts the pads 2 cm below the top."""
+    depth = scene((0.0, 0.0, 0.16, 0.2, 0.06), (0.0, 0.0, 0.04, 0.04, 0.09))
+    g = _maps(depth, [(0.0, 0.0, 0.0, 0.05, 0.9)])
+    plan = GraspPlanner(turns=(0.0,)).plan(g, depth, camera())
+    assert plan.obstruction_m <= 0
+    hand = HandGeometry()
+    assert plan.grasp.position[2] - hand.finger_depth_m == pytest.approx(0.09 - 0.02, abs=1e-3)
+    # At the hand's own 3 cm the support is between the fingers too: wider than the stroke.
+    assert GraspPlanner(turns=(0.0,), grips=(None,)).plan(g, depth, camera()) is None
