@@ -15,8 +15,8 @@ planner turns the network's quality map into grasps the hand can reach:
    empty close) or whose extent exceeds the stroke is dropped.
 3. **Clearance** (``obstruction``): the fingers' and the palm's footprints at the fitted
    grasp (the hand's dimensions, ``HandGeometry``) must reach their depth without meeting the
-   scene; where they do not, shallower grips (``grips``: the pads 2 and 1.5 cm below the
-   surface instead of the hand's 3) are fitted and checked (a box lying on another).
+   scene. Where no candidate is clear, a shallower grip (``grips``: the pads 2 cm below the
+   surface instead of the hand's 3) is fitted and checked on each (a box lying on another).
 4. **Memory**: a grasp that failed on a scene is not proposed again within ``exclude_m`` /
    ``exclude_rad`` of itself until something was lifted (``GraspPlanner.failed``,
    ``GraspPlanner.reset``).
@@ -285,7 +285,7 @@ class GraspPlanner:
         self,
         hand: HandGeometry = HandGeometry(),
         turns: tuple[float, ...] = TURNS,
-        grips: tuple[float | None, ...] = (None, 0.02, 0.015),
+        grips: tuple[float | None, ...] = (None, 0.02),
         table_z: float = 0.0,
         num_candidates: int = 40,
         min_distance: int = 4,
@@ -339,17 +339,25 @@ class GraspPlanner:
         )
         best = None
         checked = 0
-        for i, (center, angle, length, q) in enumerate(cands):
-            for turn in self.turns:
-                checked += 1
-                a = (angle + turn + math.pi / 2) % math.pi - math.pi / 2
-                one = pixel_grasp(center, a, length, quality=q)
-                try:
-                    g = _to_robot(one, depth, camera)
-                except ValueError:
-                    break  # no depth at this centre: no turn has any
-                for grip in self.grips:
-                    fitted = fit_grasp(g, height, camera, self.hand, self.table_z, grip_m=grip)
+        robot: dict = {}  # (candidate, turn) -> its deprojection (None: no depth there)
+        # Every candidate at the hand's own depth first, then the shallower grips: a full grip
+        # holds better, a shallow one only where nothing else is clear.
+        for grip in self.grips:
+            for i, (center, angle, length, q) in enumerate(cands):
+                for j, turn in enumerate(self.turns):
+                    a = (angle + turn + math.pi / 2) % math.pi - math.pi / 2
+                    if (i, j) not in robot:
+                        try:
+                            one = pixel_grasp(center, a, length, quality=q)
+                            robot[i, j] = _to_robot(one, depth, camera)
+                        except ValueError:  # no depth at this centre
+                            robot[i, j] = None
+                    if robot[i, j] is None:
+                        continue
+                    checked += 1
+                    fitted = fit_grasp(
+                        robot[i, j], height, camera, self.hand, self.table_z, grip_m=grip
+                    )
                     if fitted is None or self._excluded(fitted):
                         continue
                     excess = obstruction(fitted, height, camera, self.hand, self.table_z)
