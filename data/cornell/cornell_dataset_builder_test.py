@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 
-from hmt_jax.datasets.cornell.cornell_dataset_builder import read_object_mapping
 from hmt_jax.data import build_summary, prepare, raw
+from hmt_jax.datasets.cornell.cornell_dataset_builder import read_object_mapping
 from hmt_jax.grasp.io import read_cornell_grasps
 
 DUMMY = Path(__file__).parent / "dummy_data"

@@ -2,7 +2,9 @@
 
 Configs (the paper's real-robot tables): ``light`` (5 objects, the default), ``single``
 (1 object, Cornell-like), ``moderate`` (10) and ``heavy`` (20); 2000 scenes each at 224x224;
-plus ``smoke``, 48 light-clutter scenes for tests and quick checks.
+``clutter`` (1-15 objects that may touch, some tall, grasps kept only where the robot hand
+fits: the clutter-clearing model's data); plus ``smoke``, 48 light-clutter scenes for tests
+and quick checks.
 The scenes come from ``hmt_jax.data.synthetic`` (see its docstring for the geometry, the
 sensor model and the grasp rule). Build::
 
@@ -81,6 +83,11 @@ class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
         _config(CONFIGS["moderate"], "Moderate clutter: 10 objects per scene."),
         _config(CONFIGS["heavy"], "Heavy clutter: 20 objects per scene."),
         _config(CONFIGS["smoke"], "48 light-clutter scenes for tests and quick checks."),
+        _config(
+            CONFIGS["clutter"],
+            "1-15 objects that may touch, some tall; grasps kept where the hand's fingers and "
+            "palm fit.",
+        ),
     ]
     DEFAULT_CONFIG_NAME = "light"
 

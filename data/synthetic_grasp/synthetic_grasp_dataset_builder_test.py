@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 
 from hmt_jax.data import build_summary, prepare
-from hmt_jax.data.synthetic import CONFIGS, MAX_OPENING_PX, SceneGenerator
+from hmt_jax.data.synthetic import CONFIGS, MAX_OPENING_PX, SceneGenerator, hand_free
 from hmt_jax.grasp.geometry import rect_length
 
 
@@ -87,3 +89,48 @@ def test_scenes_are_seeded_and_varied():
     assert np.allclose(a.depth[valid] * 1000, np.round(a.depth[valid] * 1000), atol=1e-3)
     heavy = SceneGenerator(CONFIGS["heavy"]).scene(0)
     assert len(heavy.object_shape) >= 15 and len(heavy.points) > len(a.points)
+
+
+def test_hand_labels_reject_grasps_the_hand_cannot_reach():
+    """hand_free on drawn height maps (2 mm per pixel) around a 5 cm tall box, 40 rows x 20
+    cols, grasped across its rows with a 50 px (10 cm) opening: each finger then spans rows
+    36.5 px +- 8 px from the centre and 10.5 mm (5.25 px) either side; the palm, 3.9 cm above
+    the pads (which are 3 cm below the top), spans 105 mm (52.5 px) along the closing
+    direction and 31.5 mm (15.75 px) across it."""
+    h = np.zeros((224, 224), np.float32)
+    h[92:132, 102:122] = 0.05
+    centre, angle, opening = np.array([[112.0, 112.0]]), np.array([np.pi / 2]), np.array([50.0])
+    assert hand_free(centre, angle, opening, h).all()
+    finger = h.copy()
+    finger[70:80, 108:116] = 0.03  # under the upper finger: above its tip (1.3 cm)
+    assert not hand_free(centre, angle, opening, finger).any()
+    palm = h.copy()
+    palm[100:124, 124:128] = 0.2  # beside the box, under the palm's edge
+    assert not hand_free(centre, angle, opening, palm).any()
+    low = h.copy()
+    low[100:124, 124:128] = 0.055  # the same place, below the palm (5.9 cm)
+    assert hand_free(centre, angle, opening, low).all()
+    beside = h.copy()
+    beside[100:124, 132:140] = 0.2  # beyond the palm's 6.3 cm
+    assert hand_free(centre, angle, opening, beside).all()
+
+
+def test_clutter_family_draws_scene_sizes_tall_objects_and_hand_checked_labels():
+    cfg = CONFIGS["clutter"]
+    gen = SceneGenerator(cfg)
+    scenes = [gen.scene(i) for i in range(24)]
+    counts = {len(s.object_shape) for s in scenes}
+    assert min(counts) < 5 and max(counts) > 8  # 1 to 15 objects
+    assert max(float(s.object_height.max()) for s in scenes) > 0.12  # some tall ones
+    # The hand rule only removes labels: the same draw without it keeps every grasp it kept,
+    # and more.
+    plain = SceneGenerator(dataclasses.replace(cfg, hand_labels=False))
+    removed = 0
+    for i in range(8):
+        a = gen._render(np.random.default_rng((cfg.seed, i, 0)))
+        b = plain._render(np.random.default_rng((cfg.seed, i, 0)))
+        np.testing.assert_array_equal(a.rgb, b.rgb)
+        kept = {tuple(np.round(p.ravel(), 3)) for p in b.points}
+        assert all(tuple(np.round(p.ravel(), 3)) in kept for p in a.points)
+        removed += len(b.points) - len(a.points)
+    assert removed > 0

@@ -34,7 +34,15 @@ SHAPES = ("box", "cylinder", "ellipse", "bar")
 
 @dataclasses.dataclass(frozen=True)
 class SceneConfig:
-    """One family of scenes. ``size_px``: range of an object's long side in pixels."""
+    """One family of scenes. ``size_px``: range of an object's long side in pixels.
+
+    The clutter-aware options (``clutter``): ``max_objects`` > ``num_objects`` draws each
+    scene's count uniformly from that range; ``gap_px`` is the range of the free gap kept
+    around each object (0: objects may touch); ``tall`` is the share of boxes and cylinders
+    12-26 cm tall (a chips can, a standing cereal box); ``hand_labels`` keeps a grasp only if
+    the parallel-jaw hand (``hmt_jax.planning.HandGeometry``: two 26 x 21 mm fingers outside
+    the opening plus its 2 cm margin, reaching 3 cm below the grasped surface, and the
+    204 x 63 mm palm 3.9 cm above them) meets nothing on the way down."""
 
     name: str
     num_objects: int
@@ -42,6 +50,10 @@ class SceneConfig:
     size_px: tuple[float, float]
     image_size: int = 224
     seed: int = 0
+    max_objects: int | None = None
+    gap_px: tuple[float, float] = (4.0, 4.0)
+    tall: float = 0.0
+    hand_labels: bool = False
 
 
 # The paper's real-robot tables: light / moderate / heavy clutter with 5 / 10 / 20 objects.
@@ -53,6 +65,18 @@ CONFIGS = {
     "heavy": SceneConfig("heavy", 20, 2000, (24.0, 52.0), seed=3),
     # 48 light-clutter scenes: tests and quick end-to-end checks of a pipeline.
     "smoke": SceneConfig("smoke", 5, 48, (40.0, 90.0), seed=4),
+    # 1-15 objects that may touch, some tall, labelled where the hand fits (docs/sim.md).
+    "clutter": SceneConfig(
+        "clutter",
+        1,
+        2000,
+        (30.0, 90.0),
+        seed=5,
+        max_objects=15,
+        gap_px=(0.0, 6.0),
+        tall=0.15,
+        hand_labels=True,
+    ),  # fmt: skip
 }
 
 
@@ -165,12 +189,13 @@ class SceneGenerator:
         lo, hi = self.config.size_px
         shape = SHAPES[rng.choice(4, p=[0.3, 0.25, 0.25, 0.2])]
         length = rng.uniform(lo, hi)
+        tall = self.config.tall > 0 and rng.random() < self.config.tall
         if shape == "box":
             width = length * rng.uniform(0.35, 0.9)
-            height = rng.uniform(0.02, 0.10)
+            height = rng.uniform(0.12, 0.26) if tall else rng.uniform(0.02, 0.10)
         elif shape == "cylinder":
             length = width = length * rng.uniform(0.45, 0.8)  # diameter
-            height = rng.uniform(0.03, 0.12)
+            height = rng.uniform(0.12, 0.26) if tall else rng.uniform(0.03, 0.12)
         elif shape == "ellipse":
             width = length * rng.uniform(0.35, 0.75)
             height = rng.uniform(0.02, 0.07)
@@ -264,16 +289,21 @@ class SceneGenerator:
         height = np.zeros((n, n), np.float32)
         labels = np.zeros((n, n), np.uint8)
         objects, placed = [], []
-        for _ in range(self.config.num_objects):
+        cfg = self.config
+        count = cfg.num_objects
+        if cfg.max_objects is not None:
+            count = int(rng.integers(cfg.num_objects, cfg.max_objects + 1))
+        for _ in range(count):
             obj = self._sample_object(rng)
+            gap = float(rng.uniform(*cfg.gap_px))
             for _try in range(30):
-                r = obj["L"] / 2 + 2
+                r = obj["L"] / 2 + 2 + gap
                 cy, cx = rng.uniform(r * 0.6, n - r * 0.6, size=2)
                 r0, r1 = max(int(cy - r), 0), min(int(cy + r) + 2, n)
                 c0, c1 = max(int(cx - r), 0), min(int(cx + r) + 2, n)
                 rows, cols = np.mgrid[r0:r1, c0:c1].astype(np.float32)
                 u, v = self._frame(obj, cy, cx, rows, cols)
-                grown, _ = self._inside(obj, u, v, grow=4.0)  # keep a gap for fingers
+                grown, _ = self._inside(obj, u, v, grow=gap)  # keep a gap for fingers
                 if not (labels[r0:r1, c0:c1][grown] > 0).any():
                     break
             else:
@@ -311,6 +341,8 @@ class SceneGenerator:
             centre, angle, length, jaw = self._grasps(rng, obj, cy, cx)
             p = grasp_to_points(centre, angle, length, jaw)  # (G, 4, 2)
             ok = (length <= MAX_OPENING_PX) & self._fingers_free(p, labels)
+            if self.config.hand_labels:
+                ok &= hand_free(centre, angle, length, height)
             dropped += int((~ok).sum())
             pts.append(p[ok])
             owner.append(np.full(int(ok.sum()), k, np.int32))
@@ -358,6 +390,38 @@ class SceneGenerator:
         gx, gy = rng.uniform(-4e-5, 4e-5, size=2)  # table tilt, ~1 cm across the image
         z = cam + gx * (xx - n / 2) + gy * (yy - n / 2) - height
         return sensor_noise(rng, z, labels > 0, light_angle)
+
+
+def hand_free(centre, angle, length, height, hand=None) -> np.ndarray:
+    """Grasps (centres (G, 2) (row, col), angles (G,) rad, openings (G,) px) on a scene's
+    height map (H, W) metres above the table -> (G,) True where the hand reaches them: at
+    ``PX_METRES`` per pixel, the fingers (opened to the opening + the margin) and the palm
+    of ``hand`` (``HandGeometry()``) clear everything under them, the pads ``finger_depth_m``
+    below the surface at the centre. Footprint points off the image count as free table."""
+    from hmt_jax.planning import HandGeometry, box_points, hand_boxes
+
+    hand = hand or HandGeometry()
+    h, w = height.shape
+    ok = np.zeros(len(angle), bool)
+    for k, ((r, c), a, length_px) in enumerate(zip(centre, angle, length, strict=True)):
+        ri, ci = int(round(r)), int(round(c))
+        if not (0 <= ri < h and 0 <= ci < w):
+            continue
+        pad_z = hand.pad_z(float(height[ri, ci]))
+        boxes = [
+            (o / PX_METRES, su / PX_METRES, sv / PX_METRES, limit)
+            for o, su, sv, limit in hand_boxes(hand, length_px * PX_METRES, pad_z)
+        ]
+        u = np.array([-np.sin(a), np.cos(a)])  # closing direction, (d_row, d_col)
+        free = True
+        for pts, limit in box_points((r, c), u, boxes, step=1.5):
+            pr, pc = np.round(pts[:, 0]).astype(int), np.round(pts[:, 1]).astype(int)
+            inside = (pr >= 0) & (pr < h) & (pc >= 0) & (pc < w)
+            if (height[pr[inside], pc[inside]] > limit).any():
+                free = False
+                break
+        ok[k] = free
+    return ok
 
 
 class SceneSource:
