@@ -8,7 +8,9 @@ planner turns the network's quality map into grasps the hand can reach:
 
 1. **Candidates**: the quality map's local maxima (``min_distance`` apart, above
    ``threshold``), in the network's order, each with the angle the network predicts there,
-   then turned from it (``TURNS``).
+   then turned from it (``TURNS``), each also moved 1.5 and 3 cm either way across its
+   closing direction (``shifts``: along the object, where a tall part of it or a neighbour
+   blocks the palm).
 2. **Fit** (``fit_grasp``): along the closing line through the candidate, the scene's height
    at the finger pads' level gives the contiguous extent of what lies between the fingers;
    the grasp is centred on it and opened to it. A candidate whose centre is on the table (an
@@ -286,6 +288,7 @@ class GraspPlanner:
         hand: HandGeometry = HandGeometry(),
         turns: tuple[float, ...] = TURNS,
         grips: tuple[float | None, ...] = (None, 0.02),
+        shifts: tuple[float, ...] = (0.0, 0.015, -0.015, 0.03, -0.03),
         table_z: float = 0.0,
         num_candidates: int = 40,
         min_distance: int = 4,
@@ -294,6 +297,7 @@ class GraspPlanner:
         exclude_rad: float = math.radians(20),
     ):
         self.hand, self.table_z, self.turns, self.grips = hand, table_z, tuple(turns), grips
+        self.shifts = tuple(shifts)
         self.num_candidates, self.min_distance, self.threshold = (
             num_candidates,
             min_distance,
@@ -354,21 +358,29 @@ class GraspPlanner:
                             robot[i, j] = None
                     if robot[i, j] is None:
                         continue
-                    checked += 1
-                    fitted = fit_grasp(
-                        robot[i, j], height, camera, self.hand, self.table_z, grip_m=grip
-                    )
-                    if fitted is None or self._excluded(fitted):
-                        continue
-                    excess = obstruction(fitted, height, camera, self.hand, self.table_z)
-                    plan = _plan(fitted, camera, a, excess, i, turn, checked)
-                    if excess <= 0:
-                        return plan
-                    if best is None or excess < best.obstruction_m:
-                        best = plan
+                    for shift in self.shifts:
+                        checked += 1
+                        g = _shifted(robot[i, j], shift)
+                        fitted = fit_grasp(g, height, camera, self.hand, self.table_z, grip_m=grip)
+                        if fitted is None or self._excluded(fitted):
+                            continue
+                        excess = obstruction(fitted, height, camera, self.hand, self.table_z)
+                        plan = _plan(fitted, camera, a, excess, i, turn, checked)
+                        if excess <= 0:
+                            return plan
+                        if best is None or excess < best.obstruction_m:
+                            best = plan
         if best is not None:
             best.checked = checked
         return best
+
+
+def _shifted(g: RobotGrasp, shift_m: float) -> RobotGrasp:
+    """``g`` moved ``shift_m`` across its closing direction (along the object it grasps)."""
+    if shift_m == 0.0:
+        return g
+    v = np.array([-math.sin(g.yaw), math.cos(g.yaw), 0.0])
+    return dataclasses.replace(g, position=np.asarray(g.position, np.float64) + shift_m * v)
 
 
 def pixel_grasp(center, angle: float, length: float, width: float = 20.0, quality=1.0):

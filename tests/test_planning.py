@@ -242,3 +242,17 @@ def test_planner_grips_shallower_where_full_depth_would_put_the_fingers_on_a_sup
     assert plan.grasp.position[2] - hand.finger_depth_m == pytest.approx(0.09 - 0.02, abs=1e-3)
     # At the hand's own 3 cm the support is between the fingers too: wider than the stroke.
     assert GraspPlanner(turns=(0.0,), grips=(None,)).plan(g, depth, camera()) is None
+
+
+def test_planner_moves_a_grasp_along_the_object_where_the_palm_meets_a_tall_part():
+    """A 3 cm wide bar ending in a 15 cm tall block: the network's grasp 2 cm from the block
+    puts the palm (6.3 cm across the closing direction) on it; 1.5 cm further along the bar
+    it is clear."""
+    depth = scene((0.0, -0.03, 0.03, 0.1, 0.05), (0.0, 0.04, 0.03, 0.04, 0.15))
+    g = _maps(depth, [(0.0, 0.0, 0.0, 0.05, 0.9)])
+    blocked = GraspPlanner(turns=(0.0,), shifts=(0.0,)).plan(g, depth, camera())
+    assert blocked.obstruction_m > 0.05
+    plan = GraspPlanner(turns=(0.0,)).plan(g, depth, camera())
+    assert plan.obstruction_m <= 0
+    assert plan.grasp.position[1] == pytest.approx(-0.015, abs=2 * PX_M)
+    assert plan.grasp.opening_m == pytest.approx(0.03, abs=0.01)
