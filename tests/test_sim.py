@@ -128,12 +128,17 @@ def test_box_is_lifted_by_its_analytic_grasp(box_dir):
     )
     assert res["summary"]["attempts"] == 3
     assert res["summary"]["successes"] == 3, res["causes"]
-    assert res["per_object"] == {"box": {"attempts": 3, "successes": 3, "rate": 1.0}}
+    assert res["per_object"] == {
+        "box": {"attempts": 3, "successes": 3, "rate": 1.0, "placed": 3, "lost": 0,
+                "skipped": 0, "reasons": []},
+    }  # fmt: skip
     for a in res["attempts"]:
         # Across the box's 3 cm side, wherever its yaw put it.
         assert a["grasp_world"][4] == pytest.approx(BOX[0], abs=0.006)
         assert a["grasp_world"][2] == pytest.approx(BOX[2], abs=0.003)  # its top
-        assert a["lifted"] == ["box"]
+        assert a["lifted"] == ["box"] and a["target"] == "box" and a["hit"] is None
+        # The pads' height at the grasp (3 cm below the top), not after the lift.
+        assert a["pad_z_m"] == pytest.approx(BOX[2] - 0.03, abs=0.004)
 
 
 def test_grasp_beside_the_object_fails_with_its_cause(box_dir):
@@ -144,6 +149,7 @@ def test_grasp_beside_the_object_fails_with_its_cause(box_dir):
     assert a["cause"] == "empty close"
     assert res["summary"]["removed"] == 0
     assert res["causes"] == {"empty close": 1}
+    assert a["target"] is None and a["hit"] is None  # its centre was on bare table
 
 
 def test_policy_that_proposes_nothing_counts_a_no_grasp_attempt(box_dir):
@@ -153,7 +159,15 @@ def test_policy_that_proposes_nothing_counts_a_no_grasp_attempt(box_dir):
     )  # fmt: skip
     assert res["summary"]["attempts"] == 2
     assert [a["cause"] for a in res["attempts"]] == ["no grasp", "no grasp"]
-    assert res["per_object"]["box"] == {"attempts": 2, "successes": 0, "rate": 0.0}
+    assert res["per_object"]["box"] == {
+        "attempts": 2, "successes": 0, "rate": 0.0, "placed": 2, "lost": 0, "skipped": 0,
+        "reasons": [],
+    }  # fmt: skip
+    # In clutter a "no grasp" counts for no object, and says so.
+    cfg = runner.SimConfig(objects_dir=str(box_dir), scenario="light", scenes=1, num_objects=1,
+                           max_failures=1)  # fmt: skip
+    res = runner.run(cfg, policy=FixedPolicy(None), progress=False)
+    assert res["per_object"]["(no grasp)"]["attempts"] == 1
 
 
 def test_network_policy_goes_through_the_predictor(box_dir):
@@ -375,6 +389,34 @@ def test_urdf_that_fails_to_load_is_skipped_and_counted(box_dir):
     assert [s["object"] for s in broken["skipped"]] == ["broken"]
     assert "broken/model.urdf" in broken["skipped"][0]["reason"]
     assert res["summary"]["objects"] == 1 and res["summary"]["attempts"] == 1
+    # The object that never loaded has its row, with the reason, and the table says so.
+    row = res["per_object"]["broken"]
+    assert row["attempts"] == 0 and row["skipped"] == 1 and row["placed"] == 0
+    assert "broken/model.urdf" in row["reasons"][0]
+    md = runner.render_table(res)
+    assert "| broken | 0 | 0 | - | 0 | 0 | 1 |" in md
+    assert "dropped: broken: failed to load 1x" in md
+    assert res["summary"]["skipped"] == 1 and res["summary"]["lost"] == 0
+
+
+def test_an_object_lost_while_the_scene_is_built_has_its_row(box_dir, monkeypatch):
+    """An object that leaves the workspace while the scene settles (here: moved off the
+    table by a stand-in for a bad inertial origin) is listed as lost, not silently gone."""
+    real = scenes.settle
+
+    def push_off(client, bodies, *a, **k):
+        import pybullet as p
+
+        for b in bodies:
+            p.resetBasePositionAndOrientation(b, [1.0, 0.0, 0.1], [0, 0, 0, 1],
+                                              physicsClientId=client)  # fmt: skip
+        return real(client, bodies, *a, **k)
+
+    monkeypatch.setattr(scenes, "settle", push_off)
+    res = runner.run(runner.SimConfig(objects_dir=str(box_dir), trials=2), progress=False)
+    assert res["summary"]["attempts"] == 0 and res["summary"]["lost"] == 2
+    assert res["per_object"]["box"]["lost"] == 2 and res["per_object"]["box"]["placed"] == 0
+    assert "2 object placements left the workspace" in runner.render_table(res)
 
 
 def test_cli_reports_bad_input_in_one_line(tmp_path, capsys):
@@ -424,8 +466,11 @@ def test_cli_writes_results_figures_and_gif(box_dir, tmp_path, capsys):
     assert set(res["summary"]) == {
         "attempts", "successes", "grasp_success_rate", "objects", "removed", "removed_rate",
         "grasp_success_ci95", "repeats", "distinct_success_rate", "distinct_success_ci95",
+        "skipped", "lost",
     }  # fmt: skip
-    assert set(res["per_object"]["box"]) == {"attempts", "successes", "rate"}
+    assert set(res["per_object"]["box"]) == {
+        "attempts", "successes", "rate", "placed", "lost", "skipped", "reasons",
+    }  # fmt: skip
     a = res["attempts"][0]
     assert {"scene", "object", "success", "cause", "grasp_px", "grasp_world"} <= set(a)
     assert res["config"]["policy"] == "analytic" and res["config"]["trials"] == 1

@@ -81,7 +81,7 @@ class GraspOutcome:
     lifted: list[int]  # body ids held above the table at the end
     touched: list[int]  # body ids between the fingers after the close
     opening_m: float  # commanded opening
-    pad_z_m: float  # pad centre height reached, metres above the table
+    pad_z_m: float  # pad centre height where the descent ended (a collision: where it stopped)
     sim_s: float  # simulated time
     physics_s: float  # wall time in stepSimulation
     contact: dict | None = None  # collision: {"link", "body", "xyz"} of the strongest contact
@@ -293,6 +293,8 @@ class Gripper:
         target = np.array([x, y, pad_z])
         above = target + [0, 0, cfg.approach_m]
 
+        reached = None  # the pad centre's height where the descent ended
+
         def done(success, cause, lifted=(), touched=()):
             contact = self.strongest_contact() if cause == "collision" else None
             view = side_view() if side_view is not None else None
@@ -302,7 +304,7 @@ class Gripper:
                 lifted=list(lifted),
                 touched=list(touched),
                 opening_m=opening,
-                pad_z_m=float(self.pad_position()[2]),
+                pad_z_m=float(self.pad_position()[2]) if reached is None else reached,
                 sim_s=self.steps * TIME_STEP,
                 physics_s=self.physics_s,
                 contact=contact,
@@ -317,6 +319,7 @@ class Gripper:
             return done(False, "collision")
         if not self._move(above, target, yaw, abort_force=cfg.collision_force_n):
             return done(False, "collision")
+        reached = float(self.pad_position()[2])
         self._drive_fingers(0.0, cfg.close_force_n)
         still = 0
         for _ in range(int(cfg.close_s / TIME_STEP)):

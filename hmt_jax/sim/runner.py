@@ -153,6 +153,7 @@ class Worker:
             record = {"scene": index, "attempt": k, "object": isolated_name, "success": False}
             if prop is None:
                 record.update(cause="no grasp", grasp_px=None, grasp_world=None)
+                record.update(target=None, hit=None)
                 record.update(sim_s=0.0, timing=timing)
                 attempts.append(record)
                 failures += 1
@@ -177,8 +178,11 @@ class Worker:
             )
             self.gripper.on_frame = None
             lifted = [state.bodies[b] for b in out.lifted]
-            # The object an attempt counts for: what it lifted, else what lay under its centre.
-            name = isolated_name or (lifted[0] if lifted else state.bodies.get(target))
+            # The object an attempt counts for: what it lifted, else what lay under its centre
+            # (its target; a collision also names what the hand hit).
+            under = state.bodies.get(target)
+            name = isolated_name or (lifted[0] if lifted else under)
+            contact = self._contact(out.contact, state)
             for b in out.lifted:
                 self._remove(state, b)
             removed += len(out.lifted)
@@ -200,7 +204,9 @@ class Worker:
                 grasp_world=[*(float(v) for v in g.position), g.yaw, g.opening_m],
                 quality=g.quality,
                 policy_info=prop.info,
-                contact=self._contact(out.contact, state),
+                target=under,
+                hit=contact["body"] if contact else None,
+                contact=contact,
                 opening_m=out.opening_m,
                 pad_z_m=out.pad_z_m,
                 lifted=lifted,
@@ -349,7 +355,9 @@ def run(
     cpu_s = time.process_time() - cpu0 + _children_cpu() - child0
     images = [im for rec in scene_records for im in rec.pop("_images")][:figures]
     frames = [f for rec in scene_records for f in rec.pop("_frames")][:gif]
-    res = results(config, scene_records, describe, wall_s=wall_s, workers=workers)
+    # Every object of a folder gets a row (a named set's: those drawn into a scene).
+    names = [o.name for o in objects] if config.objects_dir else []
+    res = results(config, scene_records, describe, wall_s, workers, names)
     res["timing"]["cpu_s"] = cpu_s
     if out is not None:
         write_outputs(res, out, images, frames)
@@ -413,7 +421,52 @@ def mark_repeats(attempts: list[dict]) -> int:
     return count
 
 
-def results(config: SimConfig, scenes: list[dict], policy: dict, wall_s: float, workers: int):
+NO_OBJECT = {"no grasp": "(no grasp)"}  # per_object keys of attempts that count for none
+TABLE = "(table)"  # an attempt whose centre lay on the table
+
+
+def per_object_rates(attempts: list[dict], scenes: list[dict], names: list[str]) -> dict:
+    """Every object of the set (``names``) and every attempt's: attempts, successes, rate,
+    and how often it was placed, lost from the workspace or failed to load (with why)."""
+    out: dict[str, dict] = {}
+
+    def row(name):
+        return out.setdefault(
+            name,
+            {"attempts": 0, "successes": 0, "rate": None, "placed": 0, "lost": 0,
+             "skipped": 0, "reasons": []},
+        )  # fmt: skip
+
+    for name in names:
+        row(name)
+    for a in attempts:
+        key = a["object"] if a["object"] is not None else NO_OBJECT.get(a["cause"], TABLE)
+        d = row(key)
+        d["attempts"] += 1
+        d["successes"] += int(a["success"])
+    for s in scenes:
+        for name in s["placed"]:
+            row(name)["placed"] += 1
+        for name in s["lost"]:
+            row(name)["lost"] += 1
+        for skip in s["skipped"]:
+            d = row(skip["object"])
+            d["skipped"] += 1
+            if skip["reason"] not in d["reasons"]:
+                d["reasons"].append(skip["reason"])
+    for d in out.values():
+        d["rate"] = d["successes"] / d["attempts"] if d["attempts"] else None
+    return dict(sorted(out.items()))
+
+
+def results(
+    config: SimConfig,
+    scenes: list[dict],
+    policy: dict,
+    wall_s: float,
+    workers: int,
+    object_names: list[str] = (),
+):
     """The results.json content: summary, per_object, attempts, config, scenes, timing.
 
     Beside the rate per attempt, the summary's ``distinct_success_rate`` counts a failure
@@ -424,15 +477,9 @@ def results(config: SimConfig, scenes: list[dict], policy: dict, wall_s: float, 
     n, ok = len(attempts), sum(a["success"] for a in attempts)
     placed = sum(len(s["placed"]) for s in scenes)
     removed = sum(s["removed"] for s in scenes)
-    per_object: dict[str, dict] = {}
-    for a in attempts:
-        key = a["object"] if a["object"] is not None else "(none)"
-        d = per_object.setdefault(key, {"attempts": 0, "successes": 0, "rate": None})
-        d["attempts"] += 1
-        d["successes"] += int(a["success"])
-    for d in per_object.values():
-        d["rate"] = d["successes"] / d["attempts"]
-    per_object = dict(sorted(per_object.items()))
+    per_object = per_object_rates(attempts, scenes, list(object_names))
+    skipped = sum(len(s["skipped"]) for s in scenes)
+    lost = sum(len(s["lost"]) for s in scenes)
     timing_keys = ("render_s", "policy_s", "physics_s", "render_cpu_s", "policy_cpu_s")
     timing_keys += ("physics_cpu_s",)
     totals = {k: sum(a["timing"][k] for a in attempts) for k in timing_keys}
@@ -461,6 +508,8 @@ def results(config: SimConfig, scenes: list[dict], policy: dict, wall_s: float, 
             "objects": placed,
             "removed": removed,
             "removed_rate": removed / placed if placed else None,
+            "skipped": skipped,  # objects that failed to load, over all scenes
+            "lost": lost,  # objects that left the workspace, while built or cleared
         },
         "per_object": per_object,
         "attempts": attempts,
@@ -515,12 +564,24 @@ def render_table(res: dict) -> str:
         + (", ".join(f"{c} {res['causes'].get(c, 0)}" for c in CAUSES) if res["causes"] else "none")
         + f"; attempts per scene {s['attempts'] / max(len(res['scenes']), 1):.1f}",
         "",
-        "| object | attempts | successes | rate (%) |",
-        "| --- | --- | --- | --- |",
+        "| object | attempts | successes | rate (%) | placed | lost | failed to load |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name, d in res["per_object"].items():
         rate = _rate(d["successes"], d["attempts"])
-        lines.append(f"| {name} | {d['attempts']} | {d['successes']} | {rate} |")
+        lines.append(
+            f"| {name} | {d['attempts']} | {d['successes']} | {rate} | {d.get('placed', '')} "
+            f"| {d.get('lost', '')} | {d.get('skipped', '')} |"
+        )
+    dropped = [
+        f"{name}: failed to load {d['skipped']}x ({'; '.join(d['reasons'])})"
+        for name, d in res["per_object"].items()
+        if d.get("skipped")
+    ]
+    if s.get("lost"):
+        dropped.append(f"{s['lost']} object placements left the workspace (column 'lost')")
+    if dropped:
+        lines += ["", "dropped: " + "; ".join(dropped)]
     t = res["timing"]
     if t["attempts_per_minute"] is not None and s["attempts"]:
         lines += [
