@@ -3,6 +3,7 @@ the clearing loop, workers, outputs and the table command. Small scenes, a few m
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -570,3 +571,30 @@ def test_each_command_line_makes_its_sim_config_from_the_flags_it_has():
     assert cfg.num_objects is None and cfg.camera.height_m == runner.CameraConfig().height_m
     with pytest.raises(ValueError, match="--trials 0"):
         runner.sim_config_from_args(t_args, trials=0)
+
+
+def test_an_interrupted_run_keeps_what_finished_and_the_same_command_continues(box_dir, tmp_path):
+    """Ctrl-C after two scenes: results.json holds them, marked partial; the same run then
+    does the rest, and the whole equals an uninterrupted run."""
+    config = runner.SimConfig(objects_dir=str(box_dir), trials=4, policy="analytic")
+    whole = runner.run(config, progress=False)
+
+    class Interrupt(AnalyticPolicy):
+        def propose(self, obs, rng):
+            self.calls = getattr(self, "calls", 0) + 1
+            if self.calls == 3:
+                raise KeyboardInterrupt
+            return super().propose(obs, rng)
+
+    out = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        runner.run(config, policy=Interrupt(), out=out, progress=False)
+    partial = json.loads((out / "results.json").read_text())
+    assert partial["partial"] is True and [s["scene"] for s in partial["scenes"]] == [0, 1]
+    assert partial["summary"]["attempts"] == 2
+    # Another configuration is refused, not mixed in.
+    with pytest.raises(ValueError, match="another configuration .*trials"):
+        runner.run(dataclasses.replace(config, trials=5), out=out, progress=False)
+    res = runner.run(config, out=out, progress=False)
+    assert res["partial"] is False and res["summary"] == whole["summary"]
+    assert _strip_timing(res["attempts"]) == _strip_timing(whole["attempts"])

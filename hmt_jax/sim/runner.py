@@ -313,55 +313,104 @@ def run(
         raise ValueError("a policy object runs in this process only: use workers=1")
     objects = object_set(config.objects, config.objects_dir)
     n = num_scenes(config, len(objects))
-    jobs = [(i, figures, gif) for i in range(n)]
+    done = resume_scenes(out, config) if out is not None else {}
+    jobs = [(i, figures, gif) for i in range(n) if i not in done]
     t0, cpu0, child0 = time.perf_counter(), time.process_time(), _children_cpu()
-    scene_records = []
-    bar = tqdm(total=n, desc=f"sim {config.scenario}", unit="scene", disable=not progress)
-    attempts = successes = 0
+    scene_records = list(done.values())
+    bar = tqdm(total=n, initial=len(done), desc=f"sim {config.scenario}", unit="scene",
+               disable=not progress)  # fmt: skip
+    attempts = sum(len(r["attempts"]) for r in scene_records)
+    successes = sum(a["success"] for r in scene_records for a in r["attempts"])
+    images, frames = [], []
+    # Every object of a folder gets a row (a named set's: those drawn into a scene).
+    names = [o.name for o in objects] if config.objects_dir else []
+    describe = {"policy": policy_name(config.policy), "source": config.policy}
+
+    def finish(partial: bool) -> dict:
+        wall_s = time.perf_counter() - t0
+        records = sorted(scene_records, key=lambda r: r["scene"])
+        res = results(config, records, describe, wall_s, workers, names)
+        res["timing"]["cpu_s"] = time.process_time() - cpu0 + _children_cpu() - child0
+        res["partial"] = partial
+        if out is not None:
+            write_outputs(res, out, images[:figures], frames[:gif])
+        return res
 
     def collect(rec):
         nonlocal attempts, successes
+        images.extend(rec.pop("_images"))
+        frames.extend(rec.pop("_frames"))
         scene_records.append(rec)
         attempts += len(rec["attempts"])
         successes += sum(a["success"] for a in rec["attempts"])
         bar.update(1)
         bar.set_postfix(attempts=attempts, success=f"{successes}/{attempts}")
+        if out is not None and len(scene_records) < n:
+            finish(partial=True)  # what finished survives an interrupt or a crash
 
-    if workers == 1:
-        worker = Worker(config, policy)
-        describe = worker.policy.describe()
-        try:
-            for job in jobs:
-                collect(worker.run_scene(*job))
-        finally:
-            worker.close()
-    else:
-        if config.policy not in ("random", "analytic") and not Path(config.policy).exists():
-            raise FileNotFoundError(f"--policy {config.policy}: no such file or folder")
-        describe = {"policy": policy_name(config.policy), "source": config.policy}
-        ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold JAX
-        pool = ctx.Pool(workers, initializer=_init_worker, initargs=(config,))
-        try:
-            for rec in pool.imap(_run_in_worker, jobs):
-                collect(rec)
-            pool.close()
-        except BaseException:
-            pool.terminate()
-            raise
-        finally:
-            pool.join()  # reaped workers' CPU time shows in RUSAGE_CHILDREN
+    try:
+        if workers == 1:
+            worker = Worker(config, policy)
+            describe = worker.policy.describe()
+            try:
+                for job in jobs:
+                    collect(worker.run_scene(*job))
+            finally:
+                worker.close()
+        else:
+            if config.policy not in ("random", "analytic") and not Path(config.policy).exists():
+                raise FileNotFoundError(f"--policy {config.policy}: no such file or folder")
+            ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold JAX
+            pool = ctx.Pool(workers, initializer=_init_worker, initargs=(config,))
+            try:
+                for rec in pool.imap(_run_in_worker, jobs):
+                    collect(rec)
+                pool.close()
+            except BaseException:
+                pool.terminate()
+                raise
+            finally:
+                pool.join()  # reaped workers' CPU time shows in RUSAGE_CHILDREN
+    except KeyboardInterrupt:
+        bar.close()
+        if out is not None and scene_records:
+            finish(partial=True)
+            tqdm.write(
+                f"interrupted: {len(scene_records)} of {n} scenes kept in "
+                f"{Path(out) / 'results.json'} (partial); the same command continues them",
+                file=sys.stderr,
+            )
+        raise
     bar.close()
-    wall_s = time.perf_counter() - t0
-    cpu_s = time.process_time() - cpu0 + _children_cpu() - child0
-    images = [im for rec in scene_records for im in rec.pop("_images")][:figures]
-    frames = [f for rec in scene_records for f in rec.pop("_frames")][:gif]
-    # Every object of a folder gets a row (a named set's: those drawn into a scene).
-    names = [o.name for o in objects] if config.objects_dir else []
-    res = results(config, scene_records, describe, wall_s, workers, names)
-    res["timing"]["cpu_s"] = cpu_s
-    if out is not None:
-        write_outputs(res, out, images, frames)
-    return res
+    return finish(partial=False)
+
+
+def resume_scenes(out: str | Path, config: SimConfig) -> dict[int, dict]:
+    """The finished scenes of an interrupted run in ``out`` (its ``results.json`` marked
+    partial, of the same configuration) -> {scene: record}; {} if there is none. Raises
+    ValueError if ``out`` holds a run of another configuration or a finished one."""
+    path = Path(out) / "results.json"
+    if not path.exists():
+        return {}
+    try:
+        res = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"--out {out}: {path} is unreadable ({e}); move it aside") from None
+    if not res.get("partial"):
+        return {}  # a finished run is rerun (and overwritten) as before
+    saved = {k: v for k, v in res["config"].items() if k in config.to_dict()}
+    if saved != config.to_dict():
+        diff = sorted(k for k in saved if saved[k] != config.to_dict()[k])
+        raise ValueError(
+            f"--out {out}: holds an interrupted run of another configuration ({', '.join(diff)}"
+            "); use another --out or delete it"
+        )
+    by_scene: dict[int, dict] = {}
+    for scene in res["scenes"]:
+        rec = dict(scene)
+        rec["attempts"] = [a for a in res["attempts"] if a["scene"] == scene["scene"]]
+        by_scene[scene["scene"]] = rec
+    return by_scene
 
 
 def _children_cpu() -> float:

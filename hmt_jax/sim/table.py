@@ -97,7 +97,8 @@ def check_cell(path: Path, config: SimConfig) -> dict | None:
             f"{done} is a run of another configuration ({detail}); choose another --workdir "
             "or delete that folder"
         )
-    return json.loads(done.read_text())
+    res = json.loads(done.read_text())
+    return None if res.get("partial") else res  # an interrupted cell: run() continues it
 
 
 def _rates(s: dict) -> dict:
