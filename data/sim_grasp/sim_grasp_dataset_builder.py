@@ -121,6 +121,12 @@ class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
         _config("moderate", "Moderate clutter: 10 objects per scene, 500 scenes."),
         _config("heavy", "Heavy clutter: 20 objects per scene, 300 scenes."),
         _config("smoke", "3 scenes of 2 objects, a few trials each (tests)."),
+        _config(
+            "geometric",
+            "2000 frames of light, packed and pile scenes cleared one object at a time, "
+            "labelled where the planner's fit and the hand's clearance pass (no trials).",
+        ),
+        _config("geometric_smoke", "4 frames of 3-object scenes, geometric labels (tests)."),
     ]
     DEFAULT_CONFIG_NAME = "light"
     MANUAL_DOWNLOAD_INSTRUCTIONS = (
@@ -232,7 +238,8 @@ class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
             # Not fork: a forked physics client or OpenCV thread pool can hang in the child.
             ctx = multiprocessing.get_context("spawn")
             pool = ctx.Pool(workers, initializer=_init_worker, initargs=(gen, objects_dir))
-            results = pool.imap_unordered(_generate, pending)
+            # Whole builds per worker: the frames of one build reuse its settled scene.
+            results = pool.imap_unordered(_generate, pending, chunksize=gen.frames)
             worker = None
         try:
             for done, r in enumerate(results, 1):
@@ -283,8 +290,12 @@ class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
                 self.summary.skip(side["image_id"], "no object on the table")
             elif not side["grasps"]:
                 self.summary.count("negatives_in_skipped_scenes", side["negatives"])
-                trials = side["counts"]["trials"]
-                self.summary.skip(side["image_id"], f"no successful grasp in {trials} trials")
+                if gen.labels == "geometric":
+                    n = side["counts"]["candidates"]
+                    self.summary.skip(side["image_id"], f"no clear grasp among {n} candidates")
+                else:
+                    trials = side["counts"]["trials"]
+                    self.summary.skip(side["image_id"], f"no successful grasp in {trials} trials")
             else:
                 records["image_id"].append(side["image_id"])
                 records["object_id"].append(side["object_id"])

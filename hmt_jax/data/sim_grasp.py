@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from hmt_jax.data import raw
+from hmt_jax.planning import height_map
 
 # The benchmark camera's centred square: same focal length and pose as its 640 x 480 frame.
 IMAGE_SIZE = 480
@@ -83,6 +84,15 @@ class GenConfig:
     seed: int = 0
     depth_noise: bool = False
     base: str | None = None  # "light" for "light-8": the scenes are that config's first ones
+    # "physics": every candidate tried by the simulated hand (the docstring); "geometric":
+    # no trial, a candidate is kept where the planner's fit and clearance check pass
+    # (``geometric_labels``).
+    labels: str = "physics"
+    # Frames per built scene: frame k is the scene after k objects were taken away one by
+    # one (as a clearing would), each settled; scene index = build * frames + k.
+    frames: int = 1
+    # Builds cycle through these scenarios (empty: ``scenario`` only).
+    scenarios: tuple[str, ...] = ()
 
     @property
     def family(self) -> str:
@@ -97,6 +107,12 @@ class GenConfig:
 
         return self.num_objects or SCENARIOS[self.scenario]
 
+    def build_of(self, index: int) -> tuple[int, int, str]:
+        """Scene ``index`` -> (its build, its frame in the build, the build's scenario)."""
+        build, frame = divmod(index, self.frames)
+        scenario = self.scenarios[build % len(self.scenarios)] if self.scenarios else self.scenario
+        return build, frame, scenario
+
 
 CONFIGS = {
     "isolated": GenConfig("isolated", "isolated", 1800, positions=5, angles=6,
@@ -110,7 +126,18 @@ CONFIGS = {
     # Tests and quick checks: 3 scenes of 2 objects, a handful of trials each.
     "smoke": GenConfig("smoke", "light", 3, positions=2, angles=3, openings=(1.3,),
                        max_trials=8, num_objects=2),
+    # Geometric labels on cleared clutter (the planner's rule, no trials): light, packed and
+    # pile builds (the cheap ones to settle), 5 frames each as objects are taken away.
+    "geometric": GenConfig("geometric", "light", 2000, positions=0, angles=0, openings=(),
+                           max_trials=0, labels="geometric", frames=5,
+                           scenarios=("light", "packed", "pile")),
+    "geometric_smoke": GenConfig("geometric_smoke", "light", 4, positions=0, angles=0,
+                                 openings=(), max_trials=0, labels="geometric", frames=2,
+                                 num_objects=3, scenarios=("light", "packed")),
 }  # fmt: skip
+# Why a geometric candidate was not kept (``geometric_labels``).
+GEOMETRIC_SKIPS = ("no depth", "nothing fits", "fit left the object", "hand obstructed",
+                   "duplicate")  # fmt: skip
 
 
 def config_for(name: str) -> GenConfig:
@@ -186,8 +213,8 @@ def pools(specs, cfg: GenConfig) -> list[list[int]]:
 
 
 def scene_group(specs, cfg: GenConfig, index: int) -> int:
-    """Scene ``index``'s object id for splits: its object (isolated) or its pool."""
-    return index % len(pools(specs, cfg))
+    """Scene ``index``'s object id for splits: its object (isolated) or its build's pool."""
+    return cfg.build_of(index)[0] % len(pools(specs, cfg))
 
 
 # --------------------------------------------------------------------------- candidates
@@ -272,6 +299,12 @@ def sample_candidates(labels: np.ndarray, k: int, cfg: GenConfig, rng, px_per_m:
 # --------------------------------------------------------------------------- one scene
 
 
+def p_remove(client: int, body: int) -> None:
+    import pybullet as p
+
+    p.removeBody(body, physicsClientId=client)
+
+
 class SceneWorker:
     """One physics client and the gripper: generates scenes of one config and object set."""
 
@@ -295,20 +328,39 @@ class SceneWorker:
         p.disconnect(physicsClientId=self.client)
 
     def build(self, index: int):
-        """Builds, settles, renders scene ``index`` and loads the hand -> (state, frame,
-        bodies in scene-object order, their set positions)."""
+        """Builds, settles, renders scene ``index`` and (physics labels) loads the hand ->
+        (state, frame, bodies in scene-object order, their set positions).
+
+        Frame k of a build is the settled scene after k objects were taken away (a random
+        one each time, from the build's own stream); consecutive frames of one build reuse
+        it, any other index rebuilds and replays the removals (the same scene either way)."""
         from hmt_jax.sim.camera import render
-        from hmt_jax.sim.scenes import build_scene, scene_rng
+        from hmt_jax.sim.scenes import build_scene, remove_lost, scene_rng, settle
 
         cfg, c = self.cfg, self.client
-        pool = self.pools[index % len(self.pools)]
-        objects = [self.specs[i] for i in pool]
+        build, k, scenario = cfg.build_of(index)
+        pool = self.pools[build % len(self.pools)]
         seed = cfg.seed_key()
-        # The isolated scenario picks objects[index % len]: give it the scene's own object.
-        state = build_scene(c, cfg.scenario, objects, seed, index, cfg.num_objects)
-        self.gripper.load()
-        self.gripper.park()
-        frame = render(c, self.camera, scene_rng(cfg.scenario, seed, index, 1))
+        cached = getattr(self, "_built", None)
+        if cached is None or cached[0] != build or cached[1] > k:
+            objects = [self.specs[i] for i in pool]
+            # The isolated scenario picks objects[index % len]: give it the scene's own object.
+            state = build_scene(c, scenario, objects, seed, build, cfg.num_objects)
+            cached = self._built = [build, 0, state, scene_rng(scenario, seed, build, 12)]
+        state, removal = cached[2], cached[3]
+        while cached[1] < k:
+            if state.bodies:
+                body = sorted(state.bodies)[int(removal.integers(len(state.bodies)))]
+                state.bodies.pop(body)
+                p_remove(c, body)
+                if state.bodies:
+                    settle(c, state.bodies, max_s=1.0, min_s=0.1)
+                remove_lost(c, state)
+            cached[1] += 1
+        if cfg.labels == "physics":
+            self.gripper.load()
+            self.gripper.park()
+        frame = render(c, self.camera, scene_rng(scenario, seed, index, 1))
         by_name = {self.specs[i].name: i for i in pool}
         bodies = sorted(state.bodies)
         return state, frame, bodies, [by_name[state.bodies[b]] for b in bodies]
@@ -318,6 +370,25 @@ class SceneWorker:
 
     def generate(self, index: int) -> dict:
         """Scene ``index`` -> {"example": TFDS example (encoded), "counts": {...}}."""
+        state, frame, bodies, positions = self.build(index)
+        counts = {
+            "objects_placed": len(bodies),
+            "objects_failed_to_load": len(state.skipped),
+            "objects_lost": len(state.lost),
+            "objects_too_few_visible_pixels": 0,
+        }
+        labels = np.zeros(frame.seg.shape, np.uint8)
+        for k, b in enumerate(bodies):
+            labels[frame.seg == b] = k + 1
+        if self.cfg.labels == "geometric":
+            pos, neg = self._geometric_labels(frame, labels, counts)
+        else:
+            pos, neg = self._physics_labels(index, frame, labels, bodies, counts)
+        example = self._example(index, frame, labels, pos, neg, positions)
+        return {"index": index, "example": example, "counts": counts}
+
+    def _physics_labels(self, index, frame, labels, bodies, counts) -> tuple[list, list]:
+        """Every sampled candidate executed from the saved scene -> (successes, failures)."""
         import pybullet as p
 
         from hmt_jax.planning import pixel_grasp
@@ -326,21 +397,9 @@ class SceneWorker:
         from hmt_jax.sim.scenes import scene_rng
 
         cfg, c = self.cfg, self.client
-        state, frame, bodies, positions = self.build(index)
-        counts = {
-            "objects_placed": len(bodies),
-            "objects_failed_to_load": len(state.skipped),
-            "objects_lost": len(state.lost),
-            "objects_too_few_visible_pixels": 0,
-            "candidates": 0,
-            "trials": 0,
-            "successes": 0,
-            **{f"failed_{cause}": 0 for cause in CAUSES if cause != "no grasp"},
-            **{f"skipped_{r}": 0 for r in SKIP_REASONS},
-        }
-        labels = np.zeros(frame.seg.shape, np.uint8)
-        for k, b in enumerate(bodies):
-            labels[frame.seg == b] = k + 1
+        counts.update(candidates=0, trials=0, successes=0)
+        counts.update({f"failed_{cause}": 0 for cause in CAUSES if cause != "no grasp"})
+        counts.update({f"skipped_{r}": 0 for r in SKIP_REASONS})
         cam_model = self.camera.camera_model()
         px_per_m = 1.0 / self.camera.metres_per_px
         rng = scene_rng(cfg.scenario, cfg.seed_key(), index, CANDIDATE_STREAM)
@@ -358,9 +417,8 @@ class SceneWorker:
         candidates = [candidates[i] for i in order]
         state_id = p.saveState(physicsClientId=c)
         pos, neg = [], []
-        trials = 0
         for cand in candidates:
-            if trials >= cfg.max_trials:
+            if counts["trials"] >= cfg.max_trials:
                 counts["skipped_over the trial budget"] += 1
                 continue
             g = pixel_grasp(cand.center, cand.angle, cand.length, cand.width)
@@ -372,7 +430,7 @@ class SceneWorker:
             if world.opening_m + self.gripper.config.margin_m > STROKE_M:
                 counts["skipped_wider than the stroke"] += 1
                 continue
-            trials += 1
+            counts["trials"] += 1
             p.restoreState(state_id, physicsClientId=c)
             out = self.try_grasp(world, bodies[cand.obj])
             row = (
@@ -386,14 +444,74 @@ class SceneWorker:
                 neg.append((*row, CAUSES.index(out.cause)))
                 counts[f"failed_{out.cause}"] += 1
         p.removeState(state_id, physicsClientId=c)
-        counts["trials"] = trials
         counts["successes"] = len(pos)
+        return pos, neg
+
+    def _geometric_labels(self, frame, labels, counts) -> tuple[list, list]:
+        """The analytic policy's candidates on every visible object, kept where the planner's
+        fit stays on the object and the hand clears the scene -> (labels, []).
+
+        Each kept rectangle is the fitted grasp: centred on the object, opened to its extent
+        between the fingers (the executor adds the margin), jaws 2 cm."""
+        from hmt_jax.planning import fit_grasp, obstruction, pixel_grasp
+        from hmt_jax.predict import GraspPredictor
+        from hmt_jax.sim.gripper import FINGER_ACROSS_M, hand_geometry
+        from hmt_jax.sim.policies import AnalyticPolicy
+
+        counts.update(candidates=0, labels=0)
+        counts.update({f"skipped_{r}": 0 for r in GEOMETRIC_SKIPS})
+        cam = self.camera.camera_model()
+        hand = hand_geometry(self.gripper.config)
+        height = height_map(frame.depth, cam)
+        analytic = AnalyticPolicy()
+        pos = []
+        for k in range(int(labels.max())):
+            mask = (labels == k + 1) & (frame.depth > 0)
+            if mask.sum() < MIN_OBJECT_PIXELS:
+                counts["objects_too_few_visible_pixels"] += 1
+                continue
+            band = FINGER_ACROSS_M / 2 * cam.fx / float(np.median(frame.depth[mask]))
+            kept: list = []
+            for center, angle, length in analytic.grasps_on(mask, band):
+                counts["candidates"] += 1
+                try:
+                    g = GraspPredictor.to_robot(pixel_grasp(center, angle, length), frame.depth,
+                                                cam)[0]  # fmt: skip
+                except ValueError:
+                    counts["skipped_no depth"] += 1
+                    continue
+                fitted = fit_grasp(g, height, cam, hand)
+                reason = None
+                if fitted is None:
+                    reason = "nothing fits"
+                else:
+                    r, c = (int(round(v)) for v in fitted.pixel)
+                    if not (0 <= r < mask.shape[0] and 0 <= c < mask.shape[1]) or not mask[r, c]:
+                        reason = "fit left the object"
+                    elif obstruction(fitted, height, cam, hand) > 0:
+                        reason = "hand obstructed"
+                    elif any(_near(fitted, other) for other in kept):
+                        reason = "duplicate"
+                if reason:
+                    counts[f"skipped_{reason}"] += 1
+                    continue
+                kept.append(fitted)
+                length_px = fitted.opening_m * cam.fx / fitted.depth_m
+                jaw_px = 0.02 * cam.fx / fitted.depth_m
+                rect = pixel_grasp(fitted.pixel, angle, length_px, jaw_px).corners[0]
+                pos.append((np.asarray(rect, np.float32), k, np.array(
+                    [*fitted.position, fitted.yaw, fitted.opening_m], np.float32)))  # fmt: skip
+        counts["labels"] = len(pos)
+        return pos, []
+
+    def _example(self, index, frame, labels, pos, neg, positions) -> dict:
+        cfg = self.cfg
         depth, valid = raw.prepare_depth(frame.depth, f"{cfg.name} scene {index}")
 
         def stack(rows, j, shape, dtype):
             return np.stack([r[j] for r in rows]).astype(dtype) if rows else np.zeros(shape, dtype)
 
-        example = {
+        return {
             "image_id": f"{cfg.family}_{index:05d}",
             "scene_index": index,
             "object_id": scene_group(self.specs, cfg, index),
@@ -411,4 +529,9 @@ class SceneWorker:
             "object_name": [self.specs[i].name for i in positions],
             "object_number": np.array([self.numbers[i] for i in positions], np.int32),
         }
-        return {"index": index, "example": example, "counts": counts}
+
+
+def _near(a, b, within_m: float = 0.01, within_rad: float = math.radians(10)) -> bool:
+    """Two fitted grasps this close (centre and yaw) label the same grasp."""
+    d_yaw = abs((a.yaw - b.yaw + math.pi / 2) % math.pi - math.pi / 2)
+    return float(np.linalg.norm(a.position[:2] - b.position[:2])) < within_m and d_yaw < within_rad
