@@ -205,3 +205,45 @@ def test_beam_direct_runner_builds_the_same_records(built, tmp_path):
     for j in range(len(r)):
         np.testing.assert_array_equal(a[j]["grasps"], r[j]["grasps"])
         np.testing.assert_array_equal(a[j]["negatives"], r[j]["negatives"])
+
+
+def test_geometric_labels_are_clear_fitted_grasps_on_cleared_frames(tmp_path):
+    """geometric_smoke: 2 builds x 2 frames, no trials. Frame 1 is frame 0 less one object;
+    every label's centre is on its object and the hand clears the scene there (rechecked
+    with the planner on the stored depth); a frame regenerated alone is its record."""
+    from hmt_jax.planning import fit_grasp, height_map, obstruction
+    from hmt_jax.predict import RobotGrasp
+    from hmt_jax.sim.camera import CameraConfig
+    from hmt_jax.sim.gripper import GripperConfig, hand_geometry
+
+    cfg = sg.config_for("geometric_smoke")
+    builder = prepare("sim_grasp", tmp_path, config="geometric_smoke", workers=1)
+    src = builder.as_data_source("train")
+    s = build_summary(builder)
+    assert s["written"] == len(src) == cfg.num_scenes and "trials" not in s
+    assert s["candidates"] == s["labels"] + sum(s[f"skipped_{r}"] for r in sg.GEOMETRIC_SKIPS)
+    assert s["skipped_hand obstructed"] > 0  # the rule rejects some
+    frames = [src[i] for i in range(len(src))]
+    names = [[n.decode() for n in ex["object_name"]] for ex in frames]
+    for b in range(cfg.num_scenes // cfg.frames):
+        first, second = names[2 * b], names[2 * b + 1]
+        assert len(second) == len(first) - 1 and set(second) < set(first)
+    cam = CameraConfig(width=sg.IMAGE_SIZE, height=sg.IMAGE_SIZE).camera_model()
+    hand = hand_geometry(GripperConfig())
+    for ex in frames:
+        assert len(ex["negatives"]) == 0 and len(ex["grasps"]) > 0
+        labels, owner = ex["mask"][..., 0], ex["grasp_object"]
+        centre = np.round(ex["grasps"].astype(np.float64).mean(axis=1)).astype(int)
+        assert (labels[centre[:, 0], centre[:, 1]] == owner + 1).all()
+        height = height_map(ex["depth"], cam)
+        for world in ex["grasp_world"][:5]:
+            g = RobotGrasp(world[:3].astype(np.float64), float(world[3]), float(world[4]), 1.0,
+                           0.0, (0.0, 0.0))  # fmt: skip
+            assert obstruction(g, height, cam, hand) <= 0
+            assert fit_grasp(g, height, cam, hand) is not None
+    worker = sg.SceneWorker(cfg)
+    try:
+        again = worker.generate(3)["example"]
+    finally:
+        worker.close()
+    np.testing.assert_array_equal(again["grasps"], frames[3]["grasps"])
