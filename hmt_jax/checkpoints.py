@@ -52,6 +52,32 @@ class DamagedCheckpointError(UserError):
     pass
 
 
+class NonFiniteModelError(UserError):
+    pass
+
+
+def check_finite_model(model, source: str) -> None:
+    """Raises NonFiniteModelError if ``model`` has a NaN or infinite parameter or BatchNorm
+    statistic: such a model (a diverged run's) predicts nothing, and evaluation, exports and
+    the predictor would report that as no grasp found. ``source`` names where it came from."""
+    import jax
+    import numpy as np
+    from flax import nnx
+
+    leaves = [
+        np.asarray(x)
+        for x in jax.tree.leaves(nnx.state(model))
+        if jax.numpy.issubdtype(x.dtype, np.inexact)
+    ]
+    bad = sum(int(np.size(x) - np.isfinite(x).sum()) for x in leaves)
+    if bad:
+        total = sum(int(np.size(x)) for x in leaves)
+        raise NonFiniteModelError(
+            f"{source}: {bad:,} of {total:,} parameters are non-finite (NaN or inf): the run "
+            "that saved it diverged; train again with a lower --lr"
+        )
+
+
 class TrainingInterrupted(KeyboardInterrupt):
     """Training stopped by a signal after saving; ``signum`` is the signal's number."""
 
@@ -266,6 +292,7 @@ def load_model(checkpoint: str | Path, config=None):
     restored, _ = restore_or_explain(manager, step, lambda s: restore_state(manager, abstract, s))
     model, _ = nnx.merge(graphdef, restored)
     model.eval()
+    check_finite_model(model, f"checkpoint {manager_dir / str(step)}")
     return model, saved
 
 
@@ -412,6 +439,8 @@ def stop_training(stop: StopRequest, step: int, latest, others, save: Callable[[
 __all__ = [
     "CheckpointSaveError",
     "DamagedCheckpointError",
+    "NonFiniteModelError",
+    "check_finite_model",
     "StopRequest",
     "discard_after",
     "TrainingInterrupted",

@@ -80,8 +80,10 @@ def export_model(
     ``platforms`` must be ``("cpu",)``, and the loading process builds the kernel with its
     C++ compiler (``load_exported`` does).
     """
+    from hmt_jax.checkpoints import check_finite_model
     from hmt_jax.ops import IMPLS
 
+    check_finite_model(model, f"cannot export {out}: the model")
     platforms = tuple(platforms)
     impl = exportable_scan_impl(model) if scan_impl is None else scan_impl
     if impl is not None and impl not in IMPLS:
@@ -185,7 +187,15 @@ def load_exported(path: str | Path):
             raise ValueError(
                 f"image must be (B, {want[0]}, {want[1]}, {want[2]}), got {image.shape}"
             )
-        return {k: np.asarray(v) for k, v in exported.call(image).items()}
+        out = {k: np.asarray(v) for k, v in exported.call(image).items()}
+        # Exports made before export_model refused non-finite models: the weights are baked
+        # in, so their output is where a diverged model shows.
+        if np.isfinite(image).all() and not np.isfinite(out["q"]).all():
+            raise ValueError(
+                f"{path}: the exported network's output is non-finite for a finite input: its "
+                "model diverged in training; export a finite checkpoint"
+            )
+        return out
 
     return call, meta
 

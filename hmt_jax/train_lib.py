@@ -124,8 +124,15 @@ def init_state(config: Config, seed: int = 0, total_steps: int | None = None):
     return nnx.split((model, build_optimizer(model, config, total_steps)))
 
 
+def all_finite(tree) -> jax.Array:
+    """Whether every floating-point leaf of ``tree`` is finite (RNG keys and counters aside)."""
+    leaves = [x for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
 def make_train_step(graphdef, loss_weighting: str = "mean", width_weight: float = 1.0):
-    """One Adam step on a batch; a non-finite loss or gradient leaves the state untouched.
+    """One Adam step on a batch; a non-finite loss, gradient or updated state (parameters,
+    BatchNorm statistics, Adam's moments) leaves the state untouched.
 
     ``state`` is the nnx state of (model, optimiser); the step returns the new state and the
     loss terms. Skipping by selection (rather than a Python branch) keeps the step a single
@@ -133,7 +140,9 @@ def make_train_step(graphdef, loss_weighting: str = "mean", width_weight: float 
     """
 
     def train_step(state, batch):
-        model, optimizer = nnx.merge(graphdef, state)
+        # A copy: merged without it, the model's variables are ``state``'s own, the update
+        # writes through to them and the selection below would keep the update either way.
+        model, optimizer = nnx.merge(graphdef, state, copy=True)
         model.train()
 
         def loss_fn(model):
@@ -142,11 +151,11 @@ def make_train_step(graphdef, loss_weighting: str = "mean", width_weight: float 
             return total_loss(terms, width_weight), terms
 
         (loss, terms), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
-        finite = jnp.isfinite(loss) & jnp.all(
-            jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)])
-        )
         optimizer.update(model, grads)
         new_state = nnx.state((model, optimizer))
+        # The state too: a finite but huge gradient overflows Adam's second moment (or the
+        # BatchNorm statistics) and leaves non-finite parameters behind a finite loss.
+        finite = jnp.isfinite(loss) & all_finite(grads) & all_finite(new_state)
         new_state = jax.tree.map(lambda n, o: jnp.where(finite, n, o), new_state, state)
         return new_state, {"loss": loss, "finite": finite, **terms}
 
@@ -190,9 +199,10 @@ class _Epoch:
         return True
 
     def record(self) -> dict:
-        good = max(self.steps - self.skipped, 1)
+        good = self.steps - self.skipped
         return {
-            "train_loss": self.loss_sum / good,
+            # None (JSON null), not 0: an epoch whose every step was skipped has no loss.
+            "train_loss": self.loss_sum / good if good else None,
             **{f"train_{k}": v / good for k, v in self.terms.items()},
             "skipped_nonfinite": self.skipped,
             "images_per_s": self.images / max(time.perf_counter() - self.t0, 1e-9),
@@ -366,9 +376,11 @@ def _end_epoch(fold: _Fold, state, step: int, acc: _Epoch, train_iter, bar) -> d
         "val_correct": int(result.success.sum()),
         "val_count": result.count,
     }
+    loss = record["train_loss"]
     bar.write(
-        f"epoch {epoch}/{fold.config.epochs}: loss {record['train_loss']:.4f}  "
-        f"val grasp accuracy {100 * result.accuracy:.2f}% "
+        f"epoch {epoch}/{fold.config.epochs}: "
+        + ("loss -" if loss is None else f"loss {loss:.4f}")
+        + f"  val grasp accuracy {100 * result.accuracy:.2f}% "
         f"({record['val_correct']}/{result.count})"
         + (f"  skipped {acc.skipped} non-finite steps" if acc.skipped else "")
     )
@@ -378,6 +390,38 @@ def _end_epoch(fold: _Fold, state, step: int, acc: _Epoch, train_iter, bar) -> d
     if acc.skipped < acc.steps:  # not the unchanged model of a wholly skipped epoch
         save_state(fold.best, step, state, fold.metadata, {"val_accuracy": result.accuracy})
     return {**result.summary(), "epoch": epoch, "step": step}
+
+
+def _diverged(fold: _Fold, step: int, bad: int) -> NonFiniteLossError:
+    """The error that ends a run whose last ``bad`` steps up to ``step`` were all skipped;
+    it names what is kept (every saved state is finite: a skipped step changes nothing)."""
+    first = step - bad + 1
+    if first == 1:
+        what = f"every training step was non-finite (steps 1-{step}): nothing was learned"
+    else:
+        what = (
+            f"training diverged: every step since step {first} had a non-finite loss, "
+            f"gradient or update ({bad} in a row, to step {step})"
+        )
+    kept = fold.latest.latest_step()
+    if kept is None:
+        kept_text = "no checkpoint saved"
+    else:
+        kept_text = (
+            f"kept checkpoint step {kept} in {fold.latest.directory} (finite: the parameters "
+            f"after step {min(kept, first - 1)})"
+        )
+    return NonFiniteLossError(
+        f"{what}; {kept_text}; lower --lr (now {fold.config.lr:g}) or check the data"
+    )
+
+
+def _skipped_per_epoch(workdir: Path) -> list[int]:
+    path = workdir / "metrics.jsonl"
+    if not path.exists():
+        return []
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line]
+    return [int(r.get("skipped_nonfinite", 0)) for r in rows]
 
 
 def _train_loop(fold: _Fold, state, step: int, train_iter, *, on_step, stop):
@@ -406,11 +450,12 @@ def _train_loop(fold: _Fold, state, step: int, train_iter, *, on_step, stop):
             raise_save_errors(fold.latest, fold.best)  # a failed background save stops now
             step += 1
             consecutive_bad = 0 if finite else consecutive_bad + 1
-            if consecutive_bad >= config.max_consecutive_nonfinite:
-                raise NonFiniteLossError(
-                    f"{consecutive_bad} consecutive non-finite losses (step {step}); "
-                    f"lower --lr (now {config.lr}) or check the data"
-                )
+            # An epoch's worth of skipped steps in a row (at most the setting's) is no bad
+            # batch but a model that no longer computes: going on would end the run with
+            # exit 0 and the model of the step before as its result.
+            if consecutive_bad >= min(config.max_consecutive_nonfinite, fold.steps_per_epoch):
+                finish_saves(fold.latest, fold.best)
+                raise _diverged(fold, step, consecutive_bad)
             bar.set_postfix(
                 loss=f"{float(out['loss']):.4f}",
                 img_s=f"{config.batch_size / max(time.perf_counter() - t0, 1e-9):.1f}",
@@ -459,6 +504,7 @@ def train_fold(config: Config, workdir: str | Path, data, *, on_step=None, stop=
     if report is None:  # resumed a finished run: evaluate the final state once more
         report = {**_evaluate(fold, state).summary(), "epoch": config.epochs, "step": step}
     report["best_val_accuracy"] = _best_accuracy(workdir)
+    report["skipped_nonfinite_per_epoch"] = _skipped_per_epoch(workdir)
     report["split"] = data.split_report
     if fold.primary:
         atomic_write_text(workdir / "report.json", json.dumps(report, indent=2))

@@ -225,10 +225,125 @@ def test_a_run_with_only_non_finite_steps_fails_without_a_best_checkpoint(data_d
 
     config, _ = train.parse_args(_args(data_dir))
     task = _NaNImages(make_task(config, workdir=tmp_path))
-    with pytest.raises(NonFiniteLossError, match=r"every training step was non-finite \(6"):
+    with pytest.raises(NonFiniteLossError) as e:
         train_fold(config, tmp_path / "run", task)
+    # An epoch's worth (3 steps) of skips in a row ends it: no epoch of nothing goes by.
+    assert str(e.value).startswith(
+        "every training step was non-finite (steps 1-3): nothing was learned; "
+    )
     assert _steps(tmp_path / "run" / "best") == []
-    assert [r["skipped_nonfinite"] for r in _rows(tmp_path / "run")] == [3, 3]
+
+
+class _OneNaNBatchPerEpoch(_NaNImages):
+    """Training images NaN at the first step of each epoch (of 3 steps) only."""
+
+    def train_iterator(self, num_epochs=None, seed=0):
+        seen = [0]
+
+        def poison(b):
+            seen[0] += 1
+            return {**b, "image": np.full_like(b["image"], np.nan)} if seen[0] % 3 == 1 else b
+
+        return iter(self.task.train_dataset(num_epochs, seed).map(poison))
+
+
+def test_skipped_steps_are_reported_per_epoch(data_dir, tmp_path):
+    from hmt_jax.data import make_task
+    from hmt_jax.train_lib import train_fold
+
+    config, _ = train.parse_args(_args(data_dir, "--checkpoint-every-steps", "0"))
+    task = _OneNaNBatchPerEpoch(make_task(config, workdir=tmp_path))
+    report = train_fold(config, tmp_path / "run", task)
+    assert report["skipped_nonfinite_per_epoch"] == [1, 1]
+    saved = json.loads((tmp_path / "run" / "report.json").read_text())
+    assert saved["skipped_nonfinite_per_epoch"] == [1, 1]
+    # The loss averages the two finite steps of each epoch; a skipped one counts as nothing.
+    assert all(
+        np.isfinite(r["train_loss"]) and r["skipped_nonfinite"] == 1
+        for r in _rows(tmp_path / "run")
+    )
+
+
+def _ggcnn2_args(data_dir, *extra):
+    return [
+        *("--dataset-config", "smoke", "--data-dir", str(data_dir), "--model", "ggcnn2"),
+        *("--batch-size", "4", "--max-steps-per-epoch", "3", "--epochs", "3"),
+        *extra,
+    ]
+
+
+def test_a_skipped_step_leaves_the_whole_state_untouched(data_dir, tmp_path):
+    """The step's rollback is real (nnx.merge shares the state's variables unless copied),
+    and a finite loss whose update overflows is skipped too."""
+    import jax
+
+    from hmt_jax.data import make_task
+    from hmt_jax.train_lib import all_finite, init_state, make_train_step
+
+    config, _ = train.parse_args(_ggcnn2_args(data_dir, "--lr", "1e9"))
+    task = make_task(config, workdir=tmp_path)
+    graphdef, state = init_state(config, 0, 9)
+    step = jax.jit(make_train_step(graphdef))
+    it = task.train_iterator(num_epochs=1, seed=0)
+    finite = []
+    for _ in range(4):
+        b = next(it)
+        before = [np.asarray(x).copy() for x in jax.tree.leaves(state) if x.dtype.kind == "f"]
+        state, out = step(state, {"image": b["image"], "target": b["target"]})
+        finite.append(bool(out["finite"]))
+        assert bool(all_finite(state)), f"step {len(finite)} left a non-finite state"
+        if not finite[-1]:
+            after = [np.asarray(x) for x in jax.tree.leaves(state) if x.dtype.kind == "f"]
+            for x, y in zip(before, after, strict=True):
+                np.testing.assert_array_equal(x, y)
+    assert finite[0] and not all(finite)  # 1e9 diverges within these steps
+
+
+def test_a_diverging_run_stops_naming_the_step_and_keeps_only_finite_models(
+    data_dir, tmp_path, capsys
+):
+    from hmt_jax import export
+    from hmt_jax.checkpoints import NonFiniteModelError, load_model, run_managers, save_state
+    from hmt_jax.train_lib import NonFiniteLossError, all_finite, train_and_evaluate
+
+    config, _ = train.parse_args(_ggcnn2_args(data_dir, "--lr", "1e9"))
+    workdir = tmp_path / "run"
+    with pytest.raises(NonFiniteLossError) as e:
+        train_and_evaluate(config, workdir)
+    ckpts = (workdir / "checkpoints").absolute()
+    assert str(e.value) == (
+        "training diverged: every step since step 3 had a non-finite loss, gradient or update "
+        f"(3 in a row, to step 5); kept checkpoint step 3 in {ckpts} (finite: the parameters "
+        "after step 2); lower --lr (now 1e+09) or check the data"
+    )
+    assert cli.exit_status(e.value) == cli.EXIT_FAILED
+    assert not (workdir / "report.json").exists()
+    for d in ("checkpoints", "best"):
+        mgr = ocp.CheckpointManager((workdir / d).absolute())
+        for s in mgr.all_steps():
+            state = mgr.restore(s, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+            assert bool(all_finite(state["state"])), f"{d}/{s} is not finite"
+    model, saved = load_model(workdir / "best")  # finite, so it loads
+    # A checkpoint of non-finite parameters (one saved before this check) is refused by
+    # everything that loads one: evaluation, export, the predictor.
+    from flax import nnx
+
+    from hmt_jax.train_lib import init_state
+
+    graphdef, state = init_state(saved)
+    model, opt = nnx.merge(graphdef, state)
+    model.heads.kernel[...] = model.heads.kernel[...] * np.nan
+    latest, best = run_managers(tmp_path / "old", 1)
+    save_state(best, 3, nnx.state((model, opt)), {"config": saved.to_dict()}, {"val_accuracy": 0})
+    best.wait_until_finished()
+    with pytest.raises(NonFiniteModelError, match=r"best/3: \d[\d,]* of [\d,]+ parameters are non"):
+        load_model(tmp_path / "old" / "best")
+    argv = ["--checkpoint", str(tmp_path / "old" / "best"), "--out", str(tmp_path / "m.hmt")]
+    capsys.readouterr()
+    assert cli.run(export.main, argv, prog="export") == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "parameters are non-finite" in err
+    assert not (tmp_path / "m.hmt").exists()
 
 
 # --------------------------------------------------------------------------- the workdir

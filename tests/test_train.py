@@ -270,7 +270,9 @@ def test_nonfinite_steps_are_skipped_then_stop_the_run(tmp_path):
     cfg = Config(
         preset="tiny", batch_size=4, epochs=3, max_consecutive_nonfinite=2, scan_impl="fused"
     )
-    with pytest.raises(NonFiniteLossError, match="2 consecutive non-finite losses"):
+    with pytest.raises(
+        NonFiniteLossError, match=r"every training step was non-finite \(steps 1-2\)"
+    ):
         train_fold(cfg, tmp_path, _NaNTask())
 
 
