@@ -42,6 +42,32 @@ class CameraModel:
     cy: float
     cam_to_base: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(4))
 
+    def __post_init__(self):
+        # Checked here, once: a zero focal length or a NaN in the pose gives NaN or infinite
+        # robot coordinates that nothing downstream would question.
+        for name in ("fx", "fy"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"CameraModel {name}={v}: must be a positive focal length in px")
+        for name in ("cx", "cy"):
+            if not np.isfinite(getattr(self, name)):
+                raise ValueError(f"CameraModel {name}={getattr(self, name)}: must be finite (px)")
+        T = np.asarray(self.cam_to_base, np.float64)
+        if T.shape != (4, 4):
+            raise ValueError(f"CameraModel cam_to_base must be (4, 4), got {T.shape}")
+        if not np.isfinite(T).all():
+            raise ValueError(
+                f"CameraModel cam_to_base has {int((~np.isfinite(T)).sum())} non-finite entries"
+            )
+        R = T[:3, :3]
+        err = float(np.abs(R @ R.T - np.eye(3)).max())
+        if err > 1e-3 or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
+            raise ValueError(
+                "CameraModel cam_to_base is not a rigid transform (a rotation, a translation "
+                f"in metres and the row 0 0 0 1): |R R^T - I| = {err:.3g}, det R = "
+                f"{np.linalg.det(R):.3g}, last row {T[3].tolist()}"
+            )
+
     @property
     def K(self) -> np.ndarray:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
@@ -58,6 +84,7 @@ class PixelGrasps:
     quality: np.ndarray  # (k,)
     corners: np.ndarray  # (k, 4, 2) (row, col)
     maps: dict  # "q", "angle", "width": (S, S) at network resolution (over the crop)
+    image_shape: tuple[int, int] | None = None  # (H, W) of the image predicted on
 
     def __len__(self) -> int:
         return len(self.quality)
@@ -282,6 +309,7 @@ class GraspPredictor:
             quality=out["q"][0][rows, cols],
             corners=corners,
             maps={"q": out["q"][0], "angle": out["angle"][0], "width": out["width"][0]},
+            image_shape=tuple(np.shape(rgb if rgb is not None else depth)[:2]),
         )
 
     # ------------------------------------------------------------------ metres
@@ -297,14 +325,26 @@ class GraspPredictor:
         """Pixel grasps + depth (H, W) metres (or units of ``depth_scale`` metres) -> grasps
         in the robot base frame."""
         depth = check_depth(depth, depth_scale).astype(np.float64)
+        h, w = depth.shape
+        if grasps.image_shape is not None and (h, w) != tuple(grasps.image_shape):
+            gh, gw = grasps.image_shape
+            raise ValueError(
+                f"depth is {h}x{w} px, the grasps were predicted on a {gh}x{gw} image: pass "
+                "depth of the image predicted on (another size puts each grasp on another pixel)"
+            )
+        if not (0 <= camera.cx <= w and 0 <= camera.cy <= h):
+            raise ValueError(
+                f"camera principal point (cx={camera.cx}, cy={camera.cy}) lies outside the "
+                f"{w}x{h} depth image: intrinsics of another resolution?"
+            )
         T = np.asarray(camera.cam_to_base, np.float64)
-        if T.shape != (4, 4):
-            raise ValueError(f"cam_to_base must be (4, 4), got {T.shape}")
         half = neighbourhood // 2
         out = []
         for (r, c), a, length, q in zip(
             grasps.center, grasps.angle, grasps.length, grasps.quality, strict=True
         ):
+            if not (-0.5 <= r < h - 0.5 and -0.5 <= c < w - 0.5):
+                raise ValueError(f"grasp at pixel ({r:.1f}, {c:.1f}) is outside the {h}x{w} depth")
             ri, ci = int(round(r)), int(round(c))
             patch = depth[max(ri - half, 0) : ri + half + 1, max(ci - half, 0) : ci + half + 1]
             valid = patch[_valid_depth(patch)]

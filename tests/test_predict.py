@@ -158,3 +158,45 @@ def test_rgb_dtype_range_and_shape_are_named():
         with pytest.raises(ValueError, match=r"must be \(H, W, 3\) uint8, got shape .*grayscale"):
             pred.predict(rgb=gray)
     pred.predict(rgb=(rgb01 * 255).round().astype(np.uint8))  # the conversion it suggests
+
+
+def test_to_robot_refuses_a_bad_camera_and_depth_of_another_size():
+    good = _camera_looking_down()
+    # A zero focal length gave [nan, nan, nan] and an infinite opening; a NaN in the pose a
+    # NaN coordinate; a scaled "rotation" (a pose in millimetres) positions off by 1000x.
+    for kw, needle in (
+        ({"fx": 0.0}, r"CameraModel fx=0.0: must be a positive focal length in px"),
+        ({"fy": float("nan")}, r"CameraModel fy=nan: must be a positive"),
+        ({"cx": float("inf")}, r"CameraModel cx=inf: must be finite"),
+    ):
+        with pytest.raises(ValueError, match=needle):
+            CameraModel(**{"fx": 500.0, "fy": 500.0, "cx": 100.0, "cy": 100.0, **kw})
+    nan_pose = good.cam_to_base.copy()
+    nan_pose[0, 3] = np.nan
+    with pytest.raises(ValueError, match="cam_to_base has 1 non-finite entries"):
+        CameraModel(500.0, 500.0, 100.0, 100.0, nan_pose)
+    with pytest.raises(ValueError, match=r"not a rigid transform .*\|R R\^T - I\| = 1e\+06"):
+        CameraModel(500.0, 500.0, 100.0, 100.0, good.cam_to_base * 1000)
+    with pytest.raises(ValueError, match=r"must be \(4, 4\), got \(3, 4\)"):
+        CameraModel(500.0, 500.0, 100.0, 100.0, np.eye(4)[:3])
+    # Grasps predicted on one image, depth of another size: read at the wrong pixel before.
+    pred, _ = _recording_predictor("d")
+    grasps = pred.predict(depth=np.full((200, 200), 0.8, np.float32))
+    assert grasps.image_shape == (200, 200)
+    g = _grasps([(120, 140)], [0.0], [10.0])
+    g.image_shape = (200, 200)
+    with pytest.raises(
+        ValueError, match=r"depth is 100x100 px, the grasps were predicted on a 200x200"
+    ):
+        GraspPredictor.to_robot(g, np.full((100, 100), 0.8), good)
+    # Intrinsics of another resolution, and a grasp off the image.
+    with pytest.raises(
+        ValueError, match=r"principal point \(cx=100.0, cy=100.0\) lies outside the 80x60"
+    ):
+        GraspPredictor.to_robot(_grasps([(20, 20)], [0.0], [10.0]), np.full((60, 80), 0.8), good)
+    with pytest.raises(ValueError, match=r"grasp at pixel \(250.0, 140.0\) is outside the 200x200"):
+        GraspPredictor.to_robot(
+            _grasps([(250, 140)], [0.0], [10.0]), np.full((200, 200), 0.8), good
+        )
+    (a,) = GraspPredictor.to_robot(g, np.full((200, 200), 0.8), good)
+    assert np.isfinite(a.position).all()
