@@ -173,6 +173,8 @@ class GraspPredictor:
         self.meta = meta
         self.size = int(meta["image_size"])
         self.modality = meta["modality"]
+        # The crop is magnified at most 2x, the most a training pipeline zooms (0.5).
+        self.min_side = -(-self.size // 2)
 
     @classmethod
     def from_export(cls, path: str | Path) -> GraspPredictor:
@@ -267,6 +269,12 @@ class GraspPredictor:
         for name in needs:
             if np.shape(given[name])[:2] != (h, w):
                 raise ValueError(f"{name} is {np.shape(given[name])[:2]}, expected {(h, w)}")
+        if min(h, w) < self.min_side:
+            raise ValueError(
+                f"image is {h}x{w} px: this model needs at least {self.min_side} px on each side "
+                f"(its input is {self.size}x{self.size}; a smaller crop would be magnified "
+                "beyond the 2x of any training zoom, and no grasp is found in it)"
+            )
         r0, c0, s = _square_crop(h, w)
         S = self.size
         rgb_s = depth_s = None

@@ -200,3 +200,13 @@ def test_to_robot_refuses_a_bad_camera_and_depth_of_another_size():
         )
     (a,) = GraspPredictor.to_robot(g, np.full((200, 200), 0.8), good)
     assert np.isfinite(a.position).all()
+
+
+def test_images_too_small_for_the_network_are_refused_naming_the_minimum():
+    pred, seen = _recording_predictor("rgbd")  # a 32 px input: at least 16 px a side
+    assert pred.min_side == 16
+    for h, w in ((1, 1), (4, 4), (8, 1000), (15, 40)):
+        with pytest.raises(ValueError, match=rf"image is {h}x{w} px: this model needs at least 16"):
+            pred.predict(rgb=np.zeros((h, w, 3), np.uint8), depth=np.ones((h, w), np.float32))
+    pred.predict(rgb=np.zeros((16, 40, 3), np.uint8), depth=np.ones((16, 40), np.float32))
+    assert seen["x"].shape == (1, 32, 32, 4)
