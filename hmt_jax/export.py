@@ -41,6 +41,26 @@ from hmt_jax.files import atomic_output
 # Re-exported: the traced function and its meta, shared with the ONNX export.
 from hmt_jax.inference import FORMAT_VERSION, inference_fn, model_meta, normalisation_info
 
+# What jax.export lowers for; it records any other name (e.g. a misspelt "tpuu") unchecked.
+PLATFORMS = ("cpu", "cuda", "rocm", "tpu")
+
+
+def check_platforms(platforms) -> tuple[str, ...]:
+    """-> ``platforms`` as a tuple, or ValueError naming the one that is not a platform."""
+    platforms = tuple(platforms)
+    text = ",".join(platforms)
+    if not platforms:
+        raise ValueError(f"--platforms {text!r}: name at least one of {', '.join(PLATFORMS)}")
+    for name in platforms:
+        if name not in PLATFORMS:
+            hint = " (a GPU: cuda or rocm)" if name == "gpu" else ""
+            raise ValueError(
+                f"--platforms {text}: {name!r} is not one of {', '.join(PLATFORMS)}{hint}"
+            )
+    if len(set(platforms)) < len(platforms):
+        raise ValueError(f"--platforms {text}: a platform is named twice")
+    return platforms
+
 
 def exportable_scan_impl(model) -> str | None:
     """The scan impl a default export traces instead of the model's, or None to keep it.
@@ -84,7 +104,7 @@ def export_model(
     from hmt_jax.ops import IMPLS
 
     check_finite_model(model, f"cannot export {out}: the model")
-    platforms = tuple(platforms)
+    platforms = check_platforms(platforms)
     impl = exportable_scan_impl(model) if scan_impl is None else scan_impl
     if impl is not None and impl not in IMPLS:
         raise ValueError(f"scan_impl={impl!r} is not one of {sorted(IMPLS)}")
@@ -239,6 +259,17 @@ def main(argv=None) -> int:
     )
     args = p.parse_args(argv)
     fmt = args.format or ("onnx" if Path(args.out).suffix.lower() == ".onnx" else "hmt")
+    # Before the model is loaded: a bad value fails in a second, not after the restore.
+    from hmt_jax.grasp.postprocess import candidates
+
+    candidates("quality", args.num_grasps)
+    if args.batch < 1:
+        raise ValueError(f"--batch {args.batch}: must be >= 1")
+    if fmt == "hmt":
+        default = "cpu" if args.scan_impl == "native" else "cpu,cuda"
+        platforms = check_platforms((args.platforms or default).split(","))
+    elif args.platforms is not None:
+        raise ValueError("--platforms applies to .hmt exports, not onnx")
     from hmt_jax.checkpoints import load_model
 
     if args.weights:
@@ -264,8 +295,6 @@ def main(argv=None) -> int:
             model, config, args.out, args.num_grasps, batch=args.batch, scan_impl=scan_impl
         )
     else:
-        default = "cpu" if args.scan_impl == "native" else "cpu,cuda"
-        platforms = tuple((args.platforms or default).split(","))
         try:
             out = export_model(
                 model, config, args.out, args.num_grasps, platforms, scan_impl=args.scan_impl
@@ -286,6 +315,8 @@ if __name__ == "__main__":
 
 __all__ = [
     "FORMAT_VERSION",
+    "PLATFORMS",
+    "check_platforms",
     "export_model",
     "inference_fn",
     "load_exported",

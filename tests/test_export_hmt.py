@@ -207,3 +207,34 @@ def test_damaged_or_interrupted_export_is_named_never_half_written(model, tmp_pa
         export.export_model(*model, path, K, platforms=("cpu",))
     assert path.read_bytes() == good
     assert sorted(p.name for p in tmp_path.iterdir()) == ["half.hmt", "m.hmt"]  # no temp file
+
+
+def test_meaningless_num_grasps_and_platforms_are_refused_before_loading(model, tmp_path, capsys):
+    from hmt_jax import cli
+
+    def never(path):
+        raise AssertionError("the checkpoint was loaded before the arguments were checked")
+
+    out = tmp_path / "m.hmt"
+    for extra, needle in (
+        # 0 made a detector that never returns a grasp, -3 one that returns 2.
+        (["--num-grasps", "0"], "--num-grasps 0: must be a whole number >= 1"),
+        (["--num-grasps", "-3"], "--num-grasps -3: must be a whole number >= 1"),
+        (["--platforms", "cpu,tpuu"], "--platforms cpu,tpuu: 'tpuu' is not one of cpu, cuda"),
+        (["--platforms", "gpu"], "'gpu' is not one of cpu, cuda, rocm, tpu (a GPU: cuda or rocm)"),
+        (["--platforms", "cpu,cpu"], "--platforms cpu,cpu: a platform is named twice"),
+        (["--batch", "0", "--out", str(tmp_path / "m.onnx")], "--batch 0: must be >= 1"),
+    ):
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr("hmt_jax.checkpoints.load_model", never)
+            argv = ["--checkpoint", "x", "--out", str(out), *extra]
+            assert cli.run(export.main, argv, prog="export") == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and needle in err, err
+    assert list(tmp_path.iterdir()) == []
+    # The library refuses them too (the predictor and the ONNX export share inference_fn).
+    with pytest.raises(ValueError, match="--num-grasps -3: must be"):
+        export.inference_fn(model[0], -3)
+    with pytest.raises(ValueError, match="'tpuu' is not one of"):
+        export.export_model(*model, out, platforms=("cpu", "tpuu"))
+    assert not out.exists()

@@ -45,6 +45,10 @@ def candidates(rank: str, num_grasps: int) -> int:
     """How many quality peaks to detect so that :func:`rerank` can return ``num_grasps``."""
     if rank not in RANKINGS:
         raise ValueError(f"rank {rank!r}: choose from {RANKINGS}")
+    # 0 gives a detector that never returns a grasp, and a negative k slices off the end
+    # (-3 of 5 candidates returned 2).
+    if isinstance(num_grasps, bool) or int(num_grasps) != num_grasps or num_grasps < 1:
+        raise ValueError(f"--num-grasps {num_grasps}: must be a whole number >= 1")
     return num_grasps if rank == "quality" else max(num_grasps, SLACK_CANDIDATES)
 
 
