@@ -272,6 +272,12 @@ def load_model(checkpoint: str | Path, config=None):
     if not checkpoint.is_dir():
         raise FileNotFoundError(f"{checkpoint}: no such checkpoint folder")
     if (checkpoint / "meta").is_dir() or (checkpoint / "state").is_dir():
+        if not checkpoint.name.isdigit():
+            raise FileNotFoundError(
+                f"{checkpoint}: a checkpoint step folder, but orbax finds a step only under its "
+                f"number, not {checkpoint.name!r}: rename it to its step (e.g. "
+                f"{checkpoint.parent / '1'}) or give the folder that holds it"
+            )
         manager_dir, step = checkpoint.parent, int(checkpoint.name)
     else:
         manager_dir, step = checkpoint, None

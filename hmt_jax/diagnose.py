@@ -35,7 +35,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from hmt_jax import cli
 from hmt_jax.config import QUALITY_TARGETS, WIDTH_SCALE
+from hmt_jax.files import atomic_write_text
 from hmt_jax.grasp.geometry import angle_difference, grasp_to_points, points_to_grasp
 from hmt_jax.grasp.iou import rect_iou
 
@@ -266,8 +268,9 @@ def loss_terms_figure(metrics: list[dict]) -> np.ndarray:
     """Every ``train_*`` loss term and the validation accuracy per round -> RGB curve panel."""
     from hmt_jax.figures import curves_figure
 
-    keys = [k for k in metrics[0] if k.startswith("train_") and k != "train_loss"]
-    series = {k[6:]: [m[k] for m in metrics] for k in keys}
+    # Over every row: an epoch whose steps were all skipped has no terms (NaN there).
+    keys = sorted({k for m in metrics for k in m if k.startswith("train_") and k != "train_loss"})
+    series = {k[6:]: [m.get(k) for m in metrics] for k in keys}
     return curves_figure(
         [m["epoch"] for m in metrics],
         {"loss terms (log)": series, "val accuracy": {"val": [m["val_accuracy"] for m in metrics]}},
@@ -289,15 +292,25 @@ def diagnose(
 
     from hmt_jax.checkpoints import load_model
     from hmt_jax.data import make_task
+    from hmt_jax.evaluate_lib import find_checkpoints
     from hmt_jax.figures import save_png
 
     path = Path(path)
-    run = path if (path / "config.json").exists() else path.parent
-    ckpt = path / "best" if (path / "best").is_dir() else path
-    out_dir = Path(out_dir) if out_dir else run / "diagnosis"
-    out_dir.mkdir(parents=True, exist_ok=True)
+    found = find_checkpoints(path)  # before anything is written: a bad path leaves no folder
+    if len(found) > 1:
+        raise ValueError(
+            f"{path}: a cross-validation run of {len(found)} folds: diagnose one of them, "
+            f"e.g. --checkpoint {found[0][1]}"
+        )
+    ckpt = found[0][1]
+    # The run folder (its split files, metrics.jsonl): the nearest one with a config.json,
+    # at most RUN/fold_k/best/<step> above the checkpoint.
+    default = path.parent if ckpt == path else path
+    run = next((p for p in (path, *path.parents[:3]) if (p / "config.json").exists()), default)
     model, config = load_model(ckpt)
     task = make_task(config, workdir=run)
+    out_dir = Path(out_dir) if out_dir else run / "diagnosis"
+    out_dir.mkdir(parents=True, exist_ok=True)
     jit_fwd = nnx.jit(lambda m, x: m(x))
 
     def fwd(x):
@@ -321,7 +334,7 @@ def diagnose(
             report["loss_terms_figure"] = str(
                 save_png(out_dir / "loss_terms.png", loss_terms_figure(metrics))
             )
-    (out_dir / "diagnosis.json").write_text(json.dumps(report, indent=2))
+    atomic_write_text(out_dir / "diagnosis.json", json.dumps(report, indent=2))
     return report
 
 
@@ -365,6 +378,7 @@ def main(argv=None) -> int:
     p.add_argument("--train-examples", type=int, default=200, help="0: validation only")
     p.add_argument("--figures", type=int, default=8, help="PNGs of failing validation scenes")
     p.add_argument("--out", help="output folder (default: <run>/diagnosis)")
+    cli.add_debug_flag(p)
     args = p.parse_args(argv)
     report = diagnose(
         args.workdir or args.checkpoint,
@@ -378,4 +392,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli.run(main, prog="python -m hmt_jax.diagnose"))

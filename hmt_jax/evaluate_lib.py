@@ -71,14 +71,50 @@ def _figures(model, config, data, n: int, out_dir: Path) -> list[str]:
     return paths
 
 
-def _fold_checkpoints(path: Path) -> list[tuple[int | None, Path]]:
-    """A run folder -> [(fold, best checkpoint dir)], a checkpoint dir -> [(None, dir)]."""
-    folds = sorted(path.glob("fold_*/best"), key=lambda p: int(p.parent.name.split("_")[1]))
+def _is_checkpoint(path: Path) -> bool:
+    """A step folder (``meta/``, ``state/``) or a manager folder of numbered step folders."""
+    if (path / "meta").is_dir() or (path / "state").is_dir():
+        return True
+    return any(p.is_dir() and p.name.isdigit() for p in path.iterdir())
+
+
+def _steps_in(directory: Path) -> list[int]:
+    if not directory.is_dir():
+        return []
+    return sorted(int(p.name) for p in directory.iterdir() if p.is_dir() and p.name.isdigit())
+
+
+def find_checkpoints(path: str | Path) -> list[tuple[int | None, Path]]:
+    """A run folder -> [(fold, its best checkpoint)], a checkpoint folder -> [(None, it)];
+    FileNotFoundError saying what is there instead (a run with no best model yet, a folder
+    that holds no run). Creates nothing."""
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"{path}: no such run folder or checkpoint")
+    folds = [p for p in path.glob("fold_*/best") if p.parent.name[5:].isdigit()]
     if folds:
-        return [(int(p.parent.name.split("_")[1]), p) for p in folds]
-    if (path / "best").is_dir():
+        folds.sort(key=lambda p: int(p.parent.name[5:]))
+        return [(int(p.parent.name[5:]), p) for p in folds]
+    if (path / "best").is_dir() and _steps_in(path / "best"):
         return [(None, path / "best")]
-    return [(None, path)]
+    if _is_checkpoint(path):
+        return [(None, path)]
+    latest = [d for d in (path / "checkpoints", *path.glob("fold_*/checkpoints")) if _steps_in(d)]
+    if latest:
+        d = latest[0]
+        raise FileNotFoundError(
+            f"{path}: no best/ checkpoint yet (one is saved when an epoch ends with a finite "
+            f"step); {d} holds step(s) {', '.join(map(str, _steps_in(d)))}: evaluate one with "
+            f"--checkpoint {d}"
+        )
+    raise FileNotFoundError(
+        f"{path}: holds no checkpoint (no best/, fold_*/best/ or step folder): not a run "
+        "folder written by train.py, or one whose training has not saved yet"
+    )
+
+
+# The simulator's name for it (hmt_jax.sim.policies).
+_fold_checkpoints = find_checkpoints
 
 
 def config_for_evaluation(saved: Config, overrides: dict) -> Config:
@@ -105,16 +141,15 @@ def evaluate(
     from hmt_jax.data import make_task
 
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such run folder or checkpoint")
-    out_dir = Path(out_dir) if out_dir else (path if path.is_dir() else path.parent) / "eval"
+    checkpoints = find_checkpoints(path)
+    out_dir = Path(out_dir) if out_dir else path / "eval"
     per_fold, latency, fig_paths = [], None, []
-    for fold, ckpt in _fold_checkpoints(path):
+    for fold, ckpt in checkpoints:
         model, saved = load_model(ckpt)
         config = config_for_evaluation(saved, overrides or {})
         if fold is not None:
             config = config.replace(fold=fold)
-        data = make_task(config, workdir=path if path.is_dir() else path.parent)
+        data = make_task(config, workdir=path)
         fwd = nnx.jit(lambda m, x: m(x))
         with tqdm(total=data.val_size, desc=f"evaluate fold {fold}", unit="img") as bar:
             result = evaluate_config(

@@ -110,7 +110,10 @@ def _curve_panel(x, series: dict, title: str, log: bool, ylim=None, size=(360, 2
     img = np.full((h, w, 3), 255, np.uint8)
     x = np.asarray(x, np.float64)
     vals = {k: np.asarray(v, np.float64) for k, v in series.items()}
-    finite = np.concatenate([v[np.isfinite(v) & ((v > 0) | (not log))] for v in vals.values()])
+    # An empty panel draws its frame (a run whose epochs so far have no loss terms).
+    finite = np.concatenate(
+        [np.zeros(0)] + [v[np.isfinite(v) & ((v > 0) | (not log))] for v in vals.values()]
+    )
     if not finite.size:
         finite = np.array([0.0, 1.0])
     lo, hi = (float(finite.min()), float(finite.max())) if ylim is None else ylim

@@ -538,3 +538,60 @@ def test_train_cli_missing_manual_dir_is_one_message(tmp_path):
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert f"train.py: error: cornell: manual dir {missing} does not exist" in proc.stderr
     assert proc.stderr.count("Download the Cornell grasping dataset") == 1
+
+
+# --------------------------------------------------------------------------- diagnose, evaluate
+
+
+def test_diagnose_names_a_missing_or_empty_folder_and_writes_nothing(tmp_path):
+    missing, empty = tmp_path / "nowhere", tmp_path / "empty"
+    empty.mkdir()
+    for path, needle in (
+        (missing, f"{missing}: no such run folder or checkpoint"),
+        (empty, f"{empty}: holds no checkpoint (no best/, fold_*/best/ or step folder)"),
+    ):
+        # python -m: what was a 15-line traceback (and a diagnosis/ beside the folder)
+        proc = subprocess.run(
+            [sys.executable, "-m", "hmt_jax.diagnose", "--workdir", str(path)],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert proc.returncode == 2, proc.stderr[-2000:]
+        assert proc.stderr.count("\n") == 1, proc.stderr
+        assert proc.stderr.startswith(f"python -m hmt_jax.diagnose: error: {needle}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty"]
+    assert list(empty.iterdir()) == []
+
+
+def test_loss_terms_figure_of_a_run_with_a_wholly_skipped_epoch():
+    from hmt_jax.diagnose import loss_terms_figure
+
+    rows = [
+        {"epoch": 1, "train_loss": 1.2, "train_cos": 0.5, "val_accuracy": 0.1},
+        # every step skipped: no terms (train_loss null, or 0.0 from runs before that)
+        {"epoch": 2, "train_loss": None, "skipped_nonfinite": 3, "val_accuracy": 0.1},
+        {"epoch": 3, "train_loss": 0.0, "skipped_nonfinite": 3, "val_accuracy": 0.1},
+    ]
+    assert loss_terms_figure(rows).shape[2] == 3  # was KeyError: 'train_cos'
+    assert loss_terms_figure(rows[1:]).shape[2] == 3
+
+
+def test_evaluate_names_a_run_without_best_and_a_renamed_step_folder(tmp_path, capsys):
+    from hmt_jax.checkpoints import load_model
+
+    run = tmp_path / "run"
+    for d in ("checkpoints/2/state", "checkpoints/3/state", "best"):  # no best model yet
+        (run / d).mkdir(parents=True)
+    assert cli.run(evaluate.main, ["--workdir", str(run)], prog="evaluate.py") == 2
+    assert capsys.readouterr().err == (
+        f"evaluate.py: error: {run}: no best/ checkpoint yet (one is saved when an epoch ends "
+        f"with a finite step); {run / 'checkpoints'} holds step(s) 2, 3: evaluate one with "
+        f"--checkpoint {run / 'checkpoints'}\n"
+    )
+    assert not (run / "eval").exists()
+    renamed = tmp_path / "my_model"  # a step folder copied under another name
+    (renamed / "state").mkdir(parents=True)
+    with pytest.raises(FileNotFoundError, match="a checkpoint step folder, but orbax finds a "):
+        load_model(renamed)  # was: invalid literal for int() with base 10: 'my_model'
