@@ -132,3 +132,46 @@ def test_readers_name_the_file(tmp_path):
         raw.read_depth_tiff(tmp_path / "x.tiff")
     with pytest.raises(raw.DataFileError, match="d.tiff: depth map has no valid pixel"):
         raw.prepare_depth(np.full((4, 4), np.nan, np.float32), "d.tiff")
+
+
+BUILD_IN_CHILD = r"""
+import sys
+from hmt_jax.data import prepare
+b = prepare("synthetic_grasp", sys.argv[1], None, "smoke")
+print(len(b.as_data_source(split="train")))
+"""
+
+
+def test_a_second_first_build_into_one_data_dir_waits_and_reuses_the_first(tmp_path):
+    """Two first runs started together built one dataset at once, and the second failed on
+    tfds's rename ("Cannot rename ... already exists") though the data was fine."""
+    import os
+    import subprocess
+    import sys
+
+    from hmt_jax.data import load_builder
+    from hmt_jax.files import exclusive_lock
+
+    data_dir = tmp_path / "tfds"
+    builder = load_builder("synthetic_grasp", data_dir, "smoke")
+    version = Path(builder.data_dir)
+    lock = version.parent / f".build-{version.name}.lock"
+    with exclusive_lock(lock, "building it in the test") as waited:
+        assert not waited
+        child = subprocess.Popen(
+            [sys.executable, "-c", BUILD_IN_CHILD, str(data_dir)],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        line = child.stderr.readline()  # the child's first words: it waits for us
+        assert line.startswith(f"waiting for process {os.getpid()} on "), line
+        assert "which is building it in the test" in line
+        builder.download_and_prepare()  # the first build, while the child waits
+    built = version.stat().st_ino
+    out, err = child.communicate(timeout=300)
+    assert child.returncode == 0, err[-2000:]
+    assert int(out.split()[-1]) == 48  # the whole smoke split, read from the first build
+    assert "Generating" not in err and version.stat().st_ino == built  # not built twice
+    assert [p.name for p in version.parent.iterdir() if p.name.startswith("incomplete")] == []

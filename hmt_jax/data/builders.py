@@ -199,12 +199,35 @@ def prepare(
     config: str | None = None,
     **kwargs,
 ):
-    """Build dataset ``name`` into ``data_dir`` (a no-op if already built) -> the builder."""
+    """Build dataset ``name`` into ``data_dir`` (a no-op if already built) -> the builder.
+
+    Two processes building the same dataset into one ``data_dir`` (two first runs started
+    together) take turns: the second waits for the first and then reuses what it built,
+    instead of failing on tfds's final rename with "Cannot rename ... already exists"."""
+    from hmt_jax.files import exclusive_lock
+
     builder = load_builder(name, data_dir, config, **kwargs)
     dl_config = tfds.download.DownloadConfig(
         manual_dir=str(Path(manual_dir).expanduser()) if manual_dir is not None else None
     )
-    builder.download_and_prepare(download_config=dl_config)
+    if builder.data_path.exists():
+        return builder
+    version_dir = Path(builder.data_dir)
+    # Beside the version folders, under a name tfds never takes for a version.
+    lock = version_dir.parent / f".build-{version_dir.name}.lock"
+    what = f"building {builder.info.full_name} into {data_dir or 'the default data dir'}"
+    with exclusive_lock(lock, what) as waited:
+        if waited:  # built meanwhile: a builder that reads that build's info
+            builder = load_builder(name, data_dir, config, **kwargs)
+        try:
+            builder.download_and_prepare(download_config=dl_config)
+        except FileExistsError:
+            # No flock on this filesystem and another build renamed its folder first: the
+            # data is that build's, complete.
+            if not builder.data_path.exists():
+                raise
+            log.warning(f"{builder.data_dir}: built meanwhile by another process; using it")
+            builder = load_builder(name, data_dir, config, **kwargs)
     return builder
 
 
