@@ -56,6 +56,10 @@ class NonFiniteModelError(UserError):
     pass
 
 
+class CheckpointMismatchError(UserError):
+    pass
+
+
 def check_finite_model(model, source: str) -> None:
     """Raises NonFiniteModelError if ``model`` has a NaN or infinite parameter or BatchNorm
     statistic: such a model (a diverged run's) predicts nothing, and evaluation, exports and
@@ -295,7 +299,9 @@ def load_model(checkpoint: str | Path, config=None):
         saved = config.replace(**{f: getattr(saved, f) for f in NETWORK_FIELDS})
     graphdef, state = init_state(saved)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
-    restored, _ = restore_or_explain(manager, step, lambda s: restore_state(manager, abstract, s))
+    restored, _ = restore_or_explain(
+        manager, step, lambda s: restore_state(manager, abstract, s), saved
+    )
     model, _ = nnx.merge(graphdef, restored)
     model.eval()
     check_finite_model(model, f"checkpoint {manager_dir / str(step)}")
@@ -326,21 +332,44 @@ def _readable(manager, step: int) -> bool:
     return True
 
 
-def restore_or_explain(manager, step: int, restore: Callable[[int], Any]) -> Any:
+def _network_differences(manager, step: int, config) -> list[str]:
+    """The network fields (``NETWORK_FIELDS``) in which checkpoint ``step``'s saved config and
+    ``config`` differ; empty if unknown."""
+    import orbax.checkpoint as ocp
+
+    from hmt_jax.workdir import config_differences
+
+    try:
+        meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        saved = {f: meta["config"][f] for f in NETWORK_FIELDS if f in meta["config"]}
+    except Exception:  # noqa: BLE001 - a checkpoint without the config: nothing to compare
+        return []
+    want = {f: getattr(config, f) for f in NETWORK_FIELDS}
+    return config_differences(saved, want, ignore=set(want) - set(saved))
+
+
+def restore_or_explain(manager, step: int, restore: Callable[[int], Any], config=None) -> Any:
     """``restore(step)``, or DamagedCheckpointError naming the checkpoint if its files do not
-    read back. A checkpoint that reads but does not fit (another model) raises as it was."""
+    read back, or CheckpointMismatchError if they read but do not fit the target (another
+    network: the fields in which its saved config and ``config`` differ are named). Either
+    is one line; orbax's own mismatch report is a diff of the whole structure."""
     try:
         return restore(step)
     except Exception as e:  # noqa: BLE001 - sorted below into damage and mismatch
-        if _readable(manager, step):
-            raise
-        raise DamagedCheckpointError(
-            f"checkpoint {Path(manager.directory) / str(step)} is damaged: {cause(e)}"
+        where = Path(manager.directory) / str(step)
+        if not _readable(manager, step):
+            raise DamagedCheckpointError(f"checkpoint {where} is damaged: {cause(e)}") from e
+        diff = _network_differences(manager, step, config) if config is not None else []
+        raise CheckpointMismatchError(
+            f"checkpoint {where} does not fit the network restored into it"
+            + (f" ({'; '.join(diff)})" if diff else "")
+            + f": {cause(e).rstrip(':')}; rerun with the run's settings or choose another "
+            "--workdir"
         ) from e
 
 
 def restore_newest_intact(
-    manager, restore: Callable[[int], Any], workdir: str | Path
+    manager, restore: Callable[[int], Any], workdir: str | Path, config=None
 ) -> tuple[int, Any] | None:
     """-> (step, ``restore(step)``) of the newest checkpoint in ``manager`` that reads back,
     or None if there is none. Each damaged one newer than it is moved to
@@ -349,7 +378,7 @@ def restore_newest_intact(
     damaged = []
     for step in sorted(manager.all_steps(), reverse=True):
         try:
-            return step, restore_or_explain(manager, step, restore)
+            return step, restore_or_explain(manager, step, restore, config)
         except DamagedCheckpointError as e:
             src = Path(manager.directory) / str(step)
             dest = Path(workdir) / DAMAGED_DIR / f"{src.parent.name}-{step}"
@@ -443,6 +472,7 @@ def stop_training(stop: StopRequest, step: int, latest, others, save: Callable[[
 
 
 __all__ = [
+    "CheckpointMismatchError",
     "CheckpointSaveError",
     "DamagedCheckpointError",
     "NonFiniteModelError",

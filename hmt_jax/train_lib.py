@@ -95,6 +95,14 @@ def build_model(config: Config, *, rngs: nnx.Rngs) -> nnx.Module:
     )
 
 
+def parameter_shapes(config: Config) -> dict[str, tuple]:
+    """{path: shape} of the network ``config`` builds, traced without computing anything:
+    what two settings must agree on for a checkpoint of one to resume as the other."""
+    abstract = nnx.eval_shape(lambda: build_model(config, rngs=nnx.Rngs(0)))
+    flat = nnx.to_flat_state(nnx.state(abstract, nnx.Param))
+    return {"/".join(map(str, k)): tuple(v.shape) for k, v in flat}
+
+
 def learning_rate(config: Config, total_steps: int | None = None):
     """Adam's step size: ``config.lr`` throughout ("constant", the paper's protocol), or
     "cosine": a linear warm-up over the first 5% of ``total_steps`` to ``config.lr``, then a
@@ -291,6 +299,7 @@ def _restore_or_init(fold: _Fold, state):
         fold.latest,
         lambda s: restore_state(fold.latest, abstract, s, iterator=train_iter),
         fold.workdir,
+        fold.config,
     )
     step = 0
     if restored is not None:
@@ -480,18 +489,23 @@ def _train_loop(fold: _Fold, state, step: int, train_iter, *, on_step, stop):
     return state, step, report
 
 
-def train_fold(config: Config, workdir: str | Path, data, *, on_step=None, stop=None) -> dict:
+def train_fold(
+    config: Config, workdir: str | Path, data, *, on_step=None, stop=None, on_restored=None
+) -> dict:
     """Trains one split (``data`` from ``hmt_jax.data.make_task``) and returns its report.
 
     ``on_step(step, checkpoints)``, if given, is called after each step once its checkpoint
     saves are issued (``checkpoints``: the latest-checkpoint manager; its saves may still be
     in flight). ``stop`` (``hmt_jax.checkpoints.stop_on_signals``): when set, the run saves
-    and raises ``TrainingInterrupted`` after the step.
+    and raises ``TrainingInterrupted`` after the step. ``on_restored()``, if given, is
+    called once the run's state is restored (or freshly initialised), before the first step.
     """
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     fold, state = _setup(config, workdir, data)
     state, step, train_iter = _restore_or_init(fold, state)
+    if on_restored is not None:
+        on_restored()
     state, step, report = _train_loop(fold, state, step, train_iter, on_step=on_step, stop=stop)
     finish_saves(fold.latest, fold.best)
     if fold.writer is not None:
@@ -538,18 +552,22 @@ def train_and_evaluate(
 def _train_folds(config: Config, workdir: Path, *, on_step, stop) -> dict:
     from hmt_jax.data import make_task
 
-    atomic_write_text(workdir / "config.json", json.dumps(config.to_dict(), indent=2))
+    def write_config():
+        # Once the run's checkpoint is restored: a command that fails before (another
+        # network with --allow-changed-config) leaves the stored settings those of the run.
+        if jax.process_index() == 0:
+            atomic_write_text(workdir / "config.json", json.dumps(config.to_dict(), indent=2))
+
     folds = [config.fold] if config.fold is not None else list(range(config.folds))
+    run = functools.partial(train_fold, on_step=on_step, stop=stop, on_restored=write_config)
     if config.folds == 1:
         data = make_task(config, workdir=workdir)
-        return train_fold(config, workdir, data, on_step=on_step, stop=stop)
+        return run(config, workdir, data)
     reports = []
     for k in folds:
         fold_cfg = config.replace(fold=k)
         data = make_task(fold_cfg, workdir=workdir)
-        reports.append(
-            train_fold(fold_cfg, workdir / f"fold_{k}", data, on_step=on_step, stop=stop)
-        )
+        reports.append(run(fold_cfg, workdir / f"fold_{k}", data))
     summary = {"per_fold": reports, **aggregate_folds(reports)}
     atomic_write_text(workdir / "report.json", json.dumps(summary, indent=2))
     return summary

@@ -120,8 +120,39 @@ def check_resumable(workdir: Path, config: Config, allow_changed: bool = False) 
             "to resume it with the new ones"
         )
     if diff:
+        _check_same_network(workdir, saved, config)
+    if diff:
         print(f"{workdir}: resuming with changed settings: {'; '.join(diff)}", file=sys.stderr)
     return diff
+
+
+def _check_same_network(workdir: Path, saved: dict, config: Config) -> None:
+    """Refuses (before anything is built or written) a change of settings that gives the
+    network other parameters: its checkpoints cannot be restored into it, and orbax would
+    say so in a diff of the whole structure, after the dataset is built."""
+    from hmt_jax.checkpoints import NETWORK_FIELDS
+
+    fields = [f for f in NETWORK_FIELDS if f in saved]
+    net_diff = config_differences({f: saved[f] for f in fields}, config, ignore=_not(fields))
+    if not net_diff:
+        return
+    from hmt_jax.train_lib import parameter_shapes
+
+    try:
+        old = config.replace(**{f: saved[f] for f in fields})
+    except (TypeError, ValueError):  # a stored value this version no longer accepts
+        old = None
+    if old is not None and parameter_shapes(old) == parameter_shapes(config):
+        return  # e.g. another dropout: the same parameters, it resumes
+    raise ConfigChangedError(
+        f"{workdir} holds a run of another network ({'; '.join(net_diff)}): its checkpoints "
+        "cannot be resumed by this one, even with --allow-changed-config; rerun with its "
+        "settings or choose another --workdir"
+    )
+
+
+def _not(fields) -> set[str]:
+    return {f.name for f in dataclasses.fields(Config)} - set(fields)
 
 
 class WorkdirLock:

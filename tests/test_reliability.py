@@ -595,3 +595,63 @@ def test_evaluate_names_a_run_without_best_and_a_renamed_step_folder(tmp_path, c
     (renamed / "state").mkdir(parents=True)
     with pytest.raises(FileNotFoundError, match="a checkpoint step folder, but orbax finds a "):
         load_model(renamed)  # was: invalid literal for int() with base 10: 'my_model'
+
+
+# --------------------------------------------------------------------------- another network
+
+
+@pytest.fixture(scope="module")
+def ggcnn2_run(data_dir, tmp_path_factory):
+    """A finished GG-CNN2 run: 1 epoch of 2 steps."""
+    from hmt_jax.train_lib import train_and_evaluate
+
+    workdir = tmp_path_factory.mktemp("ggcnn2") / "run"
+    config, _ = train.parse_args(
+        _ggcnn2_args(data_dir, "--epochs", "1", "--max-steps-per-epoch", "2")
+    )
+    train_and_evaluate(config, workdir)
+    return config, workdir
+
+
+def test_allow_changed_config_with_another_network_is_one_line_and_changes_nothing(
+    ggcnn2_run, tmp_path, capsys, monkeypatch
+):
+    from hmt_jax.checkpoints import CheckpointMismatchError
+    from hmt_jax.train_lib import parameter_shapes, train_and_evaluate
+
+    config, original = ggcnn2_run
+    workdir = tmp_path / "run"
+    shutil.copytree(original, workdir)
+    stored = (workdir / "config.json").read_text()
+    other = config.replace(model="grconvnet")
+
+    def not_built(*a, **k):
+        raise AssertionError("the dataset was built before the settings were checked")
+
+    with monkeypatch.context() as mp:
+        mp.setattr("hmt_jax.data.make_task", not_built)
+        with pytest.raises(ConfigChangedError) as e:
+            train_and_evaluate(other, workdir, allow_changed_config=True)
+    assert str(e.value) == (
+        f"{workdir} holds a run of another network (model: 'ggcnn2' there, 'grconvnet' here): "
+        "its checkpoints cannot be resumed by this one, even with --allow-changed-config; "
+        "rerun with its settings or choose another --workdir"
+    )
+    assert capsys.readouterr().err == ""  # not even the "resuming with changed settings" note
+    assert (workdir / "config.json").read_text() == stored
+    # A workdir whose config.json an earlier command already rewrote (the checkpoints are
+    # still GG-CNN2's): the restore's mismatch is one line too, naming the difference, where
+    # orbax printed its 185-line structure diff.
+    (workdir / "config.json").write_text(json.dumps(other.to_dict()))
+    with pytest.raises(CheckpointMismatchError) as e:
+        train_and_evaluate(other, workdir)
+    msg = str(e.value)
+    assert "\n" not in msg and len(msg) < 400, msg
+    assert msg.startswith(
+        f"checkpoint {(workdir / 'checkpoints').absolute() / '2'} does not fit the network "
+        "restored into it (model: 'ggcnn2' there, 'grconvnet' here): "
+    )
+    assert json.loads((workdir / "config.json").read_text())["model"] == "grconvnet"  # as it was
+    # A change of a network field that leaves the parameters as they are still resumes.
+    drop = Config(model="grconvnet", dropout=0.1)
+    assert parameter_shapes(drop) == parameter_shapes(drop.replace(dropout=0.3))
