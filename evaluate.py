@@ -83,7 +83,8 @@ def main(argv=None) -> int:
         )
     for f in report["per_fold"]:
         name = "all" if f["fold"] is None else f"fold {f['fold']}"
-        print(f"{name:>8}: {100 * f['accuracy']:.2f}%  ({f['correct']}/{f['count']})")
+        step = f"  (checkpoint step {f['step']})" if f.get("step") is not None else ""
+        print(f"{name:>8}: {100 * f['accuracy']:.2f}%  ({f['correct']}/{f['count']}){step}")
     print(
         f"overall: {100 * report['accuracy_mean']:.2f}% +- {100 * report['accuracy_std']:.2f} "
         f"over {report['folds']} fold(s); pooled {100 * report['pooled_accuracy']:.2f}% "

@@ -260,19 +260,10 @@ NETWORK_FIELDS = (
 )
 
 
-def load_model(checkpoint: str | Path, config=None):
-    """-> (model in eval mode, config) from a checkpoint dir (a manager dir or a step dir).
-
-    ``config``: a Config to evaluate with; the network's own fields (``NETWORK_FIELDS``:
-    model, preset, input, ablations, SSM sizes, GR-ConvNet width) come from the checkpoint's."""
-    import jax
+def _locate(checkpoint: Path, step: int | None = None):
+    """-> (its orbax manager, the step to read) of a manager dir or a step dir."""
     import orbax.checkpoint as ocp
-    from flax import nnx
 
-    from hmt_jax.config import Config
-    from hmt_jax.train_lib import init_state
-
-    checkpoint = Path(checkpoint).absolute()
     if not checkpoint.is_dir():
         raise FileNotFoundError(f"{checkpoint}: no such checkpoint folder")
     if (checkpoint / "meta").is_dir() or (checkpoint / "state").is_dir():
@@ -284,11 +275,34 @@ def load_model(checkpoint: str | Path, config=None):
             )
         manager_dir, step = checkpoint.parent, int(checkpoint.name)
     else:
-        manager_dir, step = checkpoint, None
+        manager_dir = checkpoint
     manager = ocp.CheckpointManager(manager_dir, options=ocp.CheckpointManagerOptions(create=False))
     step = manager.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"{checkpoint}: no checkpoint found (expected a step folder)")
+    return manager, step
+
+
+def checkpoint_step(checkpoint: str | Path) -> int:
+    """The step ``load_model(checkpoint)`` loads now (a manager dir's newest)."""
+    return _locate(Path(checkpoint).absolute())[1]
+
+
+def load_model(checkpoint: str | Path, config=None, step: int | None = None):
+    """-> (model in eval mode, config) from a checkpoint dir (a manager dir or a step dir).
+
+    ``config``: a Config to evaluate with; the network's own fields (``NETWORK_FIELDS``:
+    model, preset, input, ablations, SSM sizes, GR-ConvNet width) come from the checkpoint's.
+    ``step``: that step of a manager dir (default: its newest; see ``checkpoint_step``)."""
+    import jax
+    import orbax.checkpoint as ocp
+    from flax import nnx
+
+    from hmt_jax.config import Config
+    from hmt_jax.train_lib import init_state
+
+    manager, step = _locate(Path(checkpoint).absolute(), step)
+    manager_dir = Path(manager.directory)
     meta = restore_or_explain(
         manager,
         step,
@@ -357,6 +371,11 @@ def restore_or_explain(manager, step: int, restore: Callable[[int], Any], config
         return restore(step)
     except Exception as e:  # noqa: BLE001 - sorted below into damage and mismatch
         where = Path(manager.directory) / str(step)
+        if not where.exists():
+            raise FileNotFoundError(
+                f"checkpoint {where} was removed while being read (a training running there "
+                "replaced it?): rerun to read the newer one"
+            ) from e
         if not _readable(manager, step):
             raise DamagedCheckpointError(f"checkpoint {where} is damaged: {cause(e)}") from e
         diff = _network_differences(manager, step, config) if config is not None else []
@@ -477,6 +496,7 @@ __all__ = [
     "DamagedCheckpointError",
     "NonFiniteModelError",
     "check_finite_model",
+    "checkpoint_step",
     "StopRequest",
     "discard_after",
     "TrainingInterrupted",

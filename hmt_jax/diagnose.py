@@ -292,7 +292,7 @@ def diagnose(
 
     from hmt_jax.checkpoints import load_model
     from hmt_jax.data import make_task
-    from hmt_jax.evaluate_lib import find_checkpoints
+    from hmt_jax.evaluate_lib import find_checkpoints, run_folder
     from hmt_jax.figures import save_png
 
     path = Path(path)
@@ -303,10 +303,7 @@ def diagnose(
             f"e.g. --checkpoint {found[0][1]}"
         )
     ckpt = found[0][1]
-    # The run folder (its split files, metrics.jsonl): the nearest one with a config.json,
-    # at most RUN/fold_k/best/<step> above the checkpoint.
-    default = path.parent if ckpt == path else path
-    run = next((p for p in (path, *path.parents[:3]) if (p / "config.json").exists()), default)
+    run = run_folder(path, ckpt)  # its split files, metrics.jsonl
     model, config = load_model(ckpt)
     task = make_task(config, workdir=run)
     out_dir = Path(out_dir) if out_dir else run / "diagnosis"

@@ -12,6 +12,7 @@ so it is exactly the split it was selected on), and folds aggregate to mean and 
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -113,6 +114,14 @@ def find_checkpoints(path: str | Path) -> list[tuple[int | None, Path]]:
     )
 
 
+def run_folder(path: Path, checkpoint: Path) -> Path:
+    """The run folder of ``checkpoint`` found under ``path``: the nearest of ``path`` and
+    the folders above it (to RUN/fold_k/best/<step>) holding a config.json; else ``path``
+    (a checkpoint given alone: the folder above it)."""
+    default = path.parent if checkpoint == path else path
+    return next((p for p in (path, *path.parents[:3]) if (p / "config.json").exists()), default)
+
+
 # The simulator's name for it (hmt_jax.sim.policies).
 _fold_checkpoints = find_checkpoints
 
@@ -138,14 +147,26 @@ def evaluate(
     out_dir: str | Path | None = None,
 ) -> dict:
     """Scores every fold's best checkpoint under ``path``; writes eval_report.json + figures."""
+    from hmt_jax.checkpoints import checkpoint_step
     from hmt_jax.data import make_task
+    from hmt_jax.workdir import training_holder
 
     path = Path(path)
     checkpoints = find_checkpoints(path)
     out_dir = Path(out_dir) if out_dir else path / "eval"
+    run = run_folder(path, checkpoints[0][1])
+    holder = training_holder(run)
+    if holder is not None:
+        tqdm.write(
+            f"note: {run} is in use by {holder}: its training is running, and its best "
+            "checkpoint is the best so far, not the final one",
+            file=sys.stderr,
+        )
     per_fold, latency, fig_paths = [], None, []
     for fold, ckpt in checkpoints:
-        model, saved = load_model(ckpt)
+        # The step read, pinned: a running training may save a newer best meanwhile.
+        step = checkpoint_step(ckpt)
+        model, saved = load_model(ckpt, step=step)
         config = config_for_evaluation(saved, overrides or {})
         if fold is not None:
             config = config.replace(fold=fold)
@@ -158,7 +179,7 @@ def evaluate(
                 config,
                 progress=bar,
             )
-        per_fold.append({"fold": fold, "checkpoint": str(ckpt), **result.summary()})
+        per_fold.append({"fold": fold, "checkpoint": str(ckpt), "step": step, **result.summary()})
         if latency is None:
             latency = measure_latency(model, config)
         if figures and not fig_paths:
@@ -169,6 +190,8 @@ def evaluate(
         "latency": latency,
         "figures": fig_paths,
         "protocol": protocol_summary(config),
+        # Who was training in the run folder as it was evaluated (None: nobody).
+        "training_running": holder,
     }
     atomic_write_text(out_dir / "eval_report.json", json.dumps(report, indent=2))
     return report

@@ -205,6 +205,24 @@ class WorkdirLock:
         self.release()
 
 
+def training_holder(workdir: str | Path) -> str | None:
+    """Who holds ``workdir``'s lock (a training running there), or None. Takes a shared
+    lock for an instant: never blocks, nor delays, a training that starts meanwhile."""
+    path = Path(workdir) / LOCK_NAME
+    if fcntl is None or not path.exists():
+        return None
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return _describe_holder(os.pread(fd, 4096, 0).decode(errors="replace"))
+    except OSError:  # no flock here: cannot tell
+        return None
+    finally:
+        os.close(fd)
+    return None
+
+
 def _describe_holder(text: str) -> str:
     try:
         h = json.loads(text)
@@ -260,5 +278,6 @@ __all__ = [
     "claim_workdir",
     "config_differences",
     "has_run_state",
+    "training_holder",
     "truncate_metrics",
 ]

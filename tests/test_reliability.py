@@ -655,3 +655,30 @@ def test_allow_changed_config_with_another_network_is_one_line_and_changes_nothi
     # A change of a network field that leaves the parameters as they are still resumes.
     drop = Config(model="grconvnet", dropout=0.1)
     assert parameter_shapes(drop) == parameter_shapes(drop.replace(dropout=0.3))
+
+
+def test_evaluate_records_the_step_and_says_when_a_training_holds_the_run(
+    ggcnn2_run, tmp_path, capsys
+):
+    from hmt_jax.evaluate_lib import evaluate as evaluate_run
+    from hmt_jax.workdir import training_holder
+
+    _, workdir = ggcnn2_run
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLD_LOCK, str(REPO), str(workdir)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "locked"  # a training running there
+        report = evaluate_run(workdir, out_dir=tmp_path / "eval")
+    finally:
+        holder.communicate("", timeout=60)
+    err = capsys.readouterr().err
+    assert f"note: {workdir} is in use by process {holder.pid} on " in err
+    assert "its best checkpoint is the best so far, not the final one" in err
+    saved = json.loads((tmp_path / "eval" / "eval_report.json").read_text())
+    assert saved["per_fold"][0]["step"] == report["per_fold"][0]["step"] == 2  # was absent
+    assert saved["training_running"].startswith(f"process {holder.pid} on ")
+    assert training_holder(workdir) is None  # it has exited: nobody holds the run
