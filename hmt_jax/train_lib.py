@@ -206,6 +206,32 @@ class _Epoch:
                 self.terms[k] = self.terms.get(k, 0.0) + float(v)
         return True
 
+    def state(self) -> dict:
+        """The sums so far, JSON (saved with a mid-epoch checkpoint: a run resumed there
+        continues them, and writes the epoch's row an uninterrupted run writes)."""
+        return {
+            "loss_sum": self.loss_sum,
+            "terms": self.terms,
+            "steps": self.steps,
+            "skipped": self.skipped,
+            "images": self.images,
+            "seconds": time.perf_counter() - self.t0,
+        }
+
+    @classmethod
+    def from_state(cls, s: dict | None) -> _Epoch:
+        if not s:
+            return cls()
+        return cls(
+            loss_sum=s["loss_sum"],
+            terms=dict(s["terms"]),
+            steps=s["steps"],
+            skipped=s["skipped"],
+            images=s["images"],
+            # the time the epoch took before the interruption, not the time in between
+            t0=time.perf_counter() - s["seconds"],
+        )
+
     def record(self) -> dict:
         good = self.steps - self.skipped
         return {
@@ -290,9 +316,10 @@ def _setup(config: Config, workdir: Path, data) -> tuple[_Fold, Any]:
 
 
 def _restore_or_init(fold: _Fold, state):
-    """-> (state, step, train iterator): the newest intact checkpoint's, or the fresh state
-    at step 0. Also drops what a resumed run will redo (metrics and checkpoints past the
-    restored step) and opens the TensorBoard writer."""
+    """-> (state, step, train iterator, progress): the newest intact checkpoint's, or the
+    fresh state at step 0 (progress: the epoch's sums so far and the non-finite streak).
+    Also drops what a resumed run will redo (metrics and checkpoints past the restored step)
+    and opens the TensorBoard writer."""
     train_iter = fold.data.train_iterator(num_epochs=fold.config.epochs, seed=fold.config.seed)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
     restored = restore_newest_intact(
@@ -301,9 +328,12 @@ def _restore_or_init(fold: _Fold, state):
         fold.workdir,
         fold.config,
     )
-    step = 0
+    step, progress = 0, {}
     if restored is not None:
-        step, (state, _) = restored
+        step, (state, meta) = restored
+        # Checkpoints written before the progress was saved have none: the epoch restarts
+        # its sums at the resumed step, as it did then.
+        progress = meta.get("progress") or {}
         state = parallel.replicate(state, fold.mesh)
         tqdm.write(f"resumed from step {step} in {fold.latest.directory}", file=sys.stderr)
     if fold.primary:
@@ -314,7 +344,7 @@ def _restore_or_init(fold: _Fold, state):
         fold.writer = SummaryWriter(str(fold.workdir / "tb"), purge_step=step + 1 if step else None)
     discard_after(step, fold.latest, fold.best)
     parallel.barrier("train_lib.restored")
-    return state, step, train_iter
+    return state, step, train_iter, progress
 
 
 def _evaluate(fold: _Fold, state) -> EvalResult:
@@ -372,9 +402,9 @@ def _log_epoch(workdir: Path, writer, record: dict):
         writer.flush()
 
 
-def _end_epoch(fold: _Fold, state, step: int, acc: _Epoch, train_iter, bar) -> dict:
-    """Validation, the metrics record, the latest and (unless every step of the epoch was
-    skipped) the best checkpoint; -> the epoch's report."""
+def _end_epoch(fold: _Fold, state, step: int, acc: _Epoch, bar) -> dict:
+    """Validation, the metrics record and (unless every step of the epoch was skipped) the
+    best checkpoint; -> the epoch's report."""
     epoch = step // fold.steps_per_epoch
     result = _evaluate(fold, state)
     record = {
@@ -395,7 +425,6 @@ def _end_epoch(fold: _Fold, state, step: int, acc: _Epoch, train_iter, bar) -> d
     )
     if fold.primary:
         _log_epoch(fold.workdir, fold.writer, record)
-    save_state(fold.latest, step, state, fold.metadata, iterator=train_iter)
     if acc.skipped < acc.steps:  # not the unchanged model of a wholly skipped epoch
         save_state(fold.best, step, state, fold.metadata, {"val_accuracy": result.accuracy})
     return {**result.summary(), "epoch": epoch, "step": step}
@@ -433,10 +462,11 @@ def _skipped_per_epoch(workdir: Path) -> list[int]:
     return [int(r.get("skipped_nonfinite", 0)) for r in rows]
 
 
-def _train_loop(fold: _Fold, state, step: int, train_iter, *, on_step, stop):
+def _train_loop(fold: _Fold, state, step: int, train_iter, progress: dict, *, on_step, stop):
     """Steps from ``step`` to the end, with the periodic actions (mid-epoch checkpoints,
-    end-of-epoch validation and saves, the non-finite rule, the stop request); -> (state,
-    step, report of the last epoch ended here or None)."""
+    end-of-epoch validation and saves, the non-finite rule, the stop request); ``progress``:
+    the restored epoch sums and non-finite streak. -> (state, step, report of the last epoch
+    ended here or None)."""
     config = fold.config
     bar = tqdm(
         total=fold.total_steps,
@@ -446,7 +476,16 @@ def _train_loop(fold: _Fold, state, step: int, train_iter, *, on_step, stop):
         dynamic_ncols=True,
         disable=not fold.primary,
     )
-    acc, consecutive_bad, report = _Epoch(), 0, None
+    acc = _Epoch.from_state(progress.get("epoch"))
+    consecutive_bad, report = int(progress.get("consecutive_nonfinite", 0)), None
+
+    def save_latest():
+        meta = {
+            **fold.metadata,
+            "progress": {"epoch": acc.state(), "consecutive_nonfinite": consecutive_bad},
+        }
+        save_state(fold.latest, step, state, meta, iterator=train_iter)
+
     if stop is not None:
         stop.armed = True  # a signal now ends the run after its step, with a checkpoint
     try:
@@ -472,16 +511,15 @@ def _train_loop(fold: _Fold, state, step: int, train_iter, *, on_step, stop):
             )
             bar.update(1)
             if step % fold.steps_per_epoch == 0:
-                report = _end_epoch(fold, state, step, acc, train_iter, bar)
+                report = _end_epoch(fold, state, step, acc, bar)
                 acc = _Epoch()
+                save_latest()
             elif config.checkpoint_every_steps and step % config.checkpoint_every_steps == 0:
-                save_state(fold.latest, step, state, fold.metadata, iterator=train_iter)
+                save_latest()
             if on_step is not None:
                 on_step(step, fold.latest)
             if stop:
-                now = (fold.latest, step, state, fold.metadata)
-                save = functools.partial(save_state, *now, iterator=train_iter)
-                stop_training(stop, step, fold.latest, [fold.best], save)
+                stop_training(stop, step, fold.latest, [fold.best], save_latest)
     finally:
         bar.close()
         if stop is not None:
@@ -503,10 +541,12 @@ def train_fold(
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     fold, state = _setup(config, workdir, data)
-    state, step, train_iter = _restore_or_init(fold, state)
+    state, step, train_iter, progress = _restore_or_init(fold, state)
     if on_restored is not None:
         on_restored()
-    state, step, report = _train_loop(fold, state, step, train_iter, on_step=on_step, stop=stop)
+    state, step, report = _train_loop(
+        fold, state, step, train_iter, progress, on_step=on_step, stop=stop
+    )
     finish_saves(fold.latest, fold.best)
     if fold.writer is not None:
         fold.writer.close()

@@ -162,6 +162,13 @@ def test_sigkill_mid_epoch_then_resume_equals_uninterrupted(data_dir, tmp_path):
     step_a, a = _final_params(killed)
     step_b, b = _final_params(straight)
     assert step_a == step_b == 6
+    # The same metrics rows: epoch 1's loss averages its 3 steps, not the one after the
+    # resume (the epoch's sums travel in the checkpoint). Throughput is the machine's.
+    rows = [
+        [{k: v for k, v in json.loads(x).items() if k != "images_per_s"} for x in lines]
+        for lines in ((d / "metrics.jsonl").read_text().splitlines() for d in (killed, straight))
+    ]
+    assert rows[0] == rows[1] and len(rows[0]) == 2
     leaves_a, leaves_b = jax.tree.leaves(a), jax.tree.leaves(b)
     assert len(leaves_a) == len(leaves_b) > 10
     for x, y in zip(leaves_a, leaves_b, strict=True):
