@@ -175,3 +175,30 @@ def test_a_second_first_build_into_one_data_dir_waits_and_reuses_the_first(tmp_p
     assert int(out.split()[-1]) == 48  # the whole smoke split, read from the first build
     assert "Generating" not in err and version.stat().st_ino == built  # not built twice
     assert [p.name for p in version.parent.iterdir() if p.name.startswith("incomplete")] == []
+
+
+def test_a_jacquard_object_folder_present_twice_is_built_once_and_named(
+    tmp_path, copy_dummy, caplog
+):
+    from hmt_jax.data.pipeline import check_unique_ids
+
+    manual = copy_dummy("jacquard")
+    obj = next(p for p in (manual / "Samples").iterdir() if any(p.iterdir()))
+    shutil.copytree(obj, manual / "Samples_copy" / obj.name)  # extracted twice
+    copies = sorted((manual / "Samples_copy" / obj.name).glob("*_grasps.txt"))
+    with caplog.at_level(logging.WARNING, logger="hmt_jax.data.builders"):
+        builder = prepare("jacquard", tmp_path / "tfds", manual)
+    ids = builder.info.metadata["image_id"]
+    assert len(ids) == len(set(ids)) == 4  # was 4 + 2 copies, with no warning
+    skipped = {Path(s["path"]): s["reason"] for s in build_summary(builder)["skipped_examples"]}
+    assert sorted(skipped) == copies
+    original = obj / copies[0].name
+    assert skipped[copies[0]] == (
+        f"same image id {copies[0].name[: -len('_grasps.txt')]!r} as {original} (a copy of "
+        "its object folder?)"
+    )
+    shown = "\n".join(r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING)
+    assert f"skipping {copies[0]}: same image id" in shown
+    # A dataset built before this (with the copies in it) is refused before it is split.
+    with pytest.raises(ValueError, match=r"D: 1 record\(s\) repeat an image id \(e.g. 'a', re"):
+        check_unique_ids(["a", "b", "a"], "D")

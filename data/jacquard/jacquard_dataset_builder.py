@@ -1,6 +1,7 @@
 """jacquard: the Jacquard grasping dataset (Depierre et al., IROS 2018), read from a manual dir.
 
-Every ``<k>_<object>_grasps.txt`` found anywhere under the manual dir is one example, with
+Every ``<k>_<object>_grasps.txt`` found anywhere under the manual dir is one example (a second
+file of the same name, in a copy of the object folder, is skipped and named), with
 its siblings ``<k>_<object>_RGB.png``, ``_perfect_depth.tiff`` or ``_stereo_depth.tiff``
 (config ``perfect``, the default, or ``stereo``) and ``_mask.png``. Every grasp line is kept
 as a rectangle (corner points as GR-ConvNet's ``load_from_jacquard_file`` at scale 1) and in
@@ -117,7 +118,17 @@ class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
         names = sorted({f.name[: -len(SUFFIX)].split("_", 1)[-1] for f in files})
         objects = {n: i for i, n in enumerate(names)}
         image_ids, object_ids = [], []
+        first: dict[str, Path] = {}
         for f in files:
+            stem = f.name[: -len(SUFFIX)]
+            if stem in first:
+                # Two copies of one view (an object folder extracted twice): an image-wise
+                # split could put one in training and the other in validation.
+                self.summary.skip(
+                    f, f"same image id {stem!r} as {first[stem]} (a copy of its object folder?)"
+                )
+                continue
+            first[stem] = f
             try:
                 ex = self._example(f, objects)
             except raw.DataFileError as e:

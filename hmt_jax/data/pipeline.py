@@ -345,6 +345,25 @@ TASK_FIELDS = (
 )
 
 
+def check_unique_ids(image_ids, where) -> None:
+    """Raises ValueError if a record id occurs twice in the built dataset ``where``: an
+    image-wise split could put one view in training and its copy in validation."""
+    seen: dict[str, int] = {}
+    dups = []
+    for i, name in enumerate(image_ids):
+        if name in seen:
+            dups.append((name, seen[name], i))
+        else:
+            seen[name] = i
+    if dups:
+        name, a, b = dups[0]
+        raise ValueError(
+            f"{where}: {len(dups)} record(s) repeat an image id (e.g. {name!r}, records {a} and "
+            f"{b}: a copy of its folder in the manual dir?), which an image-wise split can put "
+            "on both sides: delete that folder to rebuild it (the builder skips the copies)"
+        )
+
+
 def make_task(config=None, *, workdir: str | Path | None = None, **overrides) -> GraspTask:
     """Build (if needed), load and split the dataset a run configuration asks for.
 
@@ -370,6 +389,7 @@ def make_task(config=None, *, workdir: str | Path | None = None, **overrides) ->
             f"{builder.data_dir} lacks the per-record metadata {missing} (built by an older "
             "builder?): delete that folder to rebuild it"
         )
+    check_unique_ids(meta["image_id"], builder.data_dir)
     train, val, report = splits.split_indices(
         n,
         cfg["split"],
