@@ -69,6 +69,25 @@ def train_with_signal(args, at: int, how: str, timeout: int = 900):
     )
 
 
+def bind_checkout_datasets() -> None:
+    """Makes ``hmt_jax.datasets`` this checkout's data/ folder (pyproject's package-dir)
+    where an editable install of another checkout maps it to that one's builders: a git
+    worktree run with PYTHONPATH=<it> gets hmt_jax from the worktree but the builders from
+    the installed checkout, and the builders under test must be the worktree's."""
+    import importlib.util
+
+    init = REPO / "data" / "__init__.py"
+    spec = importlib.util.find_spec("hmt_jax.datasets")
+    if spec is None or Path(spec.origin).resolve() == init.resolve():
+        return
+    spec = importlib.util.spec_from_file_location(
+        "hmt_jax.datasets", init, submodule_search_locations=[str(init.parent)]
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["hmt_jax.datasets"] = module
+    spec.loader.exec_module(module)
+
+
 FIXTURES = REPO / "tests" / "fixtures"
 # The real Jacquard sample pack lives beside the repository and is never copied into it.
 SHARED = Path(os.environ.get("HMT_SHARED", REPO.parent / "shared"))

@@ -20,6 +20,7 @@ rerun after an interruption only generates the scenes that are missing there.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
 import logging
@@ -33,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import tensorflow_datasets as tfds
 
+from hmt_jax.cli import RunError, UserError
 from hmt_jax.data import features
 from hmt_jax.data import sim_grasp as sg
 from hmt_jax.data.builders import GraspBuilder
@@ -57,8 +59,22 @@ def _init_worker(cfg: sg.GenConfig, objects_dir: str | None) -> None:
     _WORKER = sg.SceneWorker(cfg, objects_dir)
 
 
-def _generate(index: int) -> dict:
-    return _WORKER.generate(index)
+def _generate_chunk(indices: list[int]) -> list[dict]:
+    return [_WORKER.generate(i) for i in indices]
+
+
+def _check_spawnable(workers: int) -> None:
+    """Raises if spawned workers cannot start: each re-runs the main script from its file,
+    and a script read from stdin (``python - <<EOF``) has none ('<stdin>')."""
+    import sys
+
+    main = getattr(sys.modules.get("__main__"), "__file__", None)
+    if main is not None and not Path(main).is_file():
+        raise UserError(
+            f"sim_grasp: cannot start {workers} generation workers: each re-runs the main "
+            f"script, and {main!r} is no file (a script from stdin?): save the script to a "
+            "file, or build with workers=1"
+        )
 
 
 def _scene_path(work: Path, index: int, suffix: str) -> Path:
@@ -230,31 +246,49 @@ class Builder(GraspBuilder, tfds.core.GeneratorBasedBuilder):
         objects_dir = self._objects[0]
         workers = min(self.workers, len(pending))
         t0 = time.perf_counter()
+        pool = worker = None
         if workers <= 1:
             worker = sg.SceneWorker(gen, objects_dir)
             results = map(worker.generate, pending)
-            pool = None
         else:
+            _check_spawnable(workers)
             # Not fork: a forked physics client or OpenCV thread pool can hang in the child.
-            ctx = multiprocessing.get_context("spawn")
-            pool = ctx.Pool(workers, initializer=_init_worker, initargs=(gen, objects_dir))
+            # An executor, not multiprocessing.Pool: a Pool replaces a worker that dies while
+            # starting with another that dies alike, forever; an executor reports it.
+            pool = concurrent.futures.ProcessPoolExecutor(
+                workers,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_init_worker,
+                initargs=(gen, objects_dir),
+            )
             # Whole builds per worker: the frames of one build reuse its settled scene.
-            results = pool.imap_unordered(_generate, pending, chunksize=gen.frames)
-            worker = None
+            step = max(1, gen.frames)
+            chunks = [pending[i : i + step] for i in range(0, len(pending), step)]
+            futures = [pool.submit(_generate_chunk, c) for c in chunks]
+            results = (r for f in concurrent.futures.as_completed(futures) for r in f.result())
         try:
-            for done, r in enumerate(results, 1):
-                _save(work, r)
-                if done % 10 == 0 or done == len(pending):
-                    log.info(
-                        "sim_grasp/%s: %d of %d scenes generated (%.1f s)",
-                        gen.name, done, len(pending), time.perf_counter() - t0,
-                    )  # fmt: skip
-            if pool is not None:
-                pool.close()
+            try:
+                for done, r in enumerate(results, 1):
+                    _save(work, r)
+                    if done % 10 == 0 or done == len(pending):
+                        log.info(
+                            "sim_grasp/%s: %d of %d scenes generated (%.1f s)",
+                            gen.name, done, len(pending), time.perf_counter() - t0,
+                        )  # fmt: skip
+            except concurrent.futures.BrokenExecutor as e:
+                kept = len(pending) - len(self._pending(work))
+                raise RunError(
+                    f"sim_grasp: a generation worker process died ({e}); {kept} scene(s) "
+                    f"generated before are kept in {work}: rerun to continue, or build with "
+                    "workers=1 to see the worker's error in this process"
+                ) from None
         finally:
             if pool is not None:
-                pool.terminate()
-                pool.join()
+                # Kills what still runs (an interrupted build): nothing of a scene is saved
+                # until it is whole.
+                for p in list(getattr(pool, "_processes", {}).values()):
+                    p.terminate()
+                pool.shutdown(wait=True, cancel_futures=True)
             if worker is not None:
                 worker.close()
         self._generation = {"workers": workers, "scenes": len(pending)}

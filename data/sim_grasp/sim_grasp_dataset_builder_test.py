@@ -11,7 +11,7 @@ pytest.importorskip("pybullet", reason="sim_grasp needs the sim extra (pybullet)
 
 import tensorflow_datasets as tfds  # noqa: E402
 
-from hmt_jax.data import build_summary, make_task, prepare  # noqa: E402
+from hmt_jax.data import build_summary, load_builder, make_task, prepare  # noqa: E402
 from hmt_jax.data import sim_grasp as sg  # noqa: E402
 from hmt_jax.testing import REPO  # noqa: E402
 
@@ -247,3 +247,119 @@ def test_geometric_labels_are_clear_fitted_grasps_on_cleared_frames(tmp_path):
     finally:
         worker.close()
     np.testing.assert_array_equal(again["grasps"], frames[3]["grasps"])
+
+
+# Builds with 2 workers run in a child process: a script (or stdin) of the kind a user runs,
+# and one that binds hmt_jax.datasets (as the root conftest does) before its spawned workers
+# re-run it, so that they import this checkout's builder too. Each case that ends in an
+# error hung forever before: a multiprocessing.Pool replaces a worker that dies while
+# starting with another that dies alike.
+BUILD = r"""
+import os, sys
+sys.path.insert(0, {repo!r})
+from hmt_jax.testing import bind_checkout_datasets
+bind_checkout_datasets()
+if __name__ == "__main__":
+    from hmt_jax import cli
+    from hmt_jax.data import prepare
+    if {kill_workers}:
+        import hmt_jax.datasets.sim_grasp.sim_grasp_dataset_builder as m
+        m._init_worker = os._exit  # every worker dies as it starts (a TypeError in it)
+    def build(argv):
+        b = prepare("sim_grasp", argv[0], config="smoke", workers=2)
+        print(b.info.metadata["build_summary"]["generation"]["workers"])
+    sys.exit(cli.run(build, [{data_dir!r}], prog="build"))
+"""
+
+
+def _build_in_child(data_dir, *, stdin: bool = False, kill_workers: bool = False):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    script = BUILD.format(repo=str(REPO), kill_workers=kill_workers, data_dir=str(data_dir))
+    if stdin:  # python - <<EOF: spawned workers cannot re-run the main script
+        argv, text = [sys.executable, "-"], script
+    else:
+        path = data_dir.parent / f"{data_dir.name}_build.py"
+        path.write_text(script)
+        argv, text = [sys.executable, str(path)], None
+    proc = subprocess.Popen(
+        argv,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        out, err = proc.communicate(text, timeout=240)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail("the build with 2 workers did not end (respawning workers that die?)")
+    return proc.returncode, out, err
+
+
+def test_two_workers_build_what_one_builds(built, tmp_path):
+    """The process pool (spawned workers, whole builds each) writes the single process's."""
+    one, _ = built
+    status, out, err = _build_in_child(tmp_path / "tfds")
+    assert status == 0 and out.split()[-1] == "2", err[-3000:]
+    two = load_builder("sim_grasp", tmp_path / "tfds", "smoke")
+    assert two.info.metadata["image_id"] == one.info.metadata["image_id"]
+    a, b = one.as_data_source("train"), two.as_data_source("train")
+    for i in range(len(a)):
+        np.testing.assert_array_equal(a[i]["grasps"], b[i]["grasps"])
+
+
+def test_workers_that_cannot_start_end_the_build_at_once_in_one_line(tmp_path):
+    status, _, err = _build_in_child(tmp_path / "tfds", stdin=True)
+    assert status == 2 and "Traceback" not in err, err[-3000:]
+    assert err.strip().splitlines()[-1] == (
+        "build: error: sim_grasp: cannot start 2 generation workers: each re-runs the main "
+        "script, and '<stdin>' is no file (a script from stdin?): save the script to a file, "
+        "or build with workers=1"
+    )
+    status, _, err = _build_in_child(tmp_path / "tfds2", kill_workers=True)
+    assert status == 1, err[-3000:]
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("build: error: sim_grasp: a generation worker process died (")
+    assert "0 scene(s) generated before are kept in " in last and "workers=1" in last
+
+
+def test_an_unguarded_build_script_is_named_not_left_waiting(tmp_path):
+    """A script without ``if __name__ == '__main__':``: each spawned worker re-runs it and
+    would wait on the build lock its parent holds."""
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        BUILD.format(repo=str(REPO), kill_workers=False, data_dir=str(tmp_path / "tfds")).replace(
+            'if __name__ == "__main__":\n', "if True:\n"
+        )
+    )
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen(
+        [sys.executable, str(script)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        _, err = proc.communicate(timeout=240)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail("an unguarded build script hung")
+    assert proc.returncode == 1
+    assert "a worker process is re-running the script that builds the dataset" in err
+    assert (
+        err.strip()
+        .splitlines()[-1]
+        .startswith("build: error: sim_grasp: a generation worker process died (")
+    )

@@ -33,6 +33,8 @@ from typing import Any
 import tensorflow_datasets as tfds
 from etils import epath
 
+from hmt_jax.cli import UserError
+
 log = logging.getLogger(__name__)
 
 BUILDERS = ("synthetic_grasp", "cornell", "jacquard", "ocid_grasp", "sim_grasp")
@@ -204,8 +206,18 @@ def prepare(
     Two processes building the same dataset into one ``data_dir`` (two first runs started
     together) take turns: the second waits for the first and then reuses what it built,
     instead of failing on tfds's final rename with "Cannot rename ... already exists"."""
+    import multiprocessing
+
     from hmt_jax.files import exclusive_lock
 
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        # A spawned worker re-running an unguarded main script: it would wait on the build
+        # lock its parent holds (or spawn workers of its own), and the parent on it, forever.
+        raise UserError(
+            f"{name}: a worker process is re-running the script that builds the dataset "
+            "(spawned workers import the main script): put that script's code under "
+            "if __name__ == '__main__':"
+        )
     builder = load_builder(name, data_dir, config, **kwargs)
     dl_config = tfds.download.DownloadConfig(
         manual_dir=str(Path(manual_dir).expanduser()) if manual_dir is not None else None
