@@ -393,21 +393,38 @@ def restore_newest_intact(
     """-> (step, ``restore(step)``) of the newest checkpoint in ``manager`` that reads back,
     or None if there is none. Each damaged one newer than it is moved to
     ``<workdir>/damaged_checkpoints/`` (so that the run can save that step again) and named.
+
+    Every process of a multi-host run calls it. They agree on each step (one that any of
+    them cannot read is damaged for all, so all restore the same step), and process 0 alone
+    moves a damaged folder, after every process has tried it: on a shared filesystem two
+    movers, or a reader behind a mover, would race.
     """
+    import jax
+
+    from hmt_jax import parallel
+
+    primary = jax.process_index() == 0
     damaged = []
     for step in sorted(manager.all_steps(), reverse=True):
+        src = Path(manager.directory) / str(step)
+        error = None
         try:
-            return step, restore_or_explain(manager, step, restore, config)
+            result = restore_or_explain(manager, step, restore, config)
         except DamagedCheckpointError as e:
-            src = Path(manager.directory) / str(step)
-            dest = Path(workdir) / DAMAGED_DIR / f"{src.parent.name}-{step}"
+            error = e
+        if not parallel.any_process(error is not None):
+            return step, result
+        dest = Path(workdir) / DAMAGED_DIR / f"{src.parent.name}-{step}"
+        if primary:
             if dest.exists():
                 shutil.rmtree(dest)
             dest.parent.mkdir(parents=True, exist_ok=True)
             shutil.move(src, dest)
-            manager.reload()
-            damaged.append(str(dest))
-            _say(f"{e}; moved it to {dest}")
+            reason = error or f"checkpoint {src} is damaged: unreadable on another process"
+            _say(f"{reason}; moved it to {dest}")
+        parallel.barrier(f"checkpoints.moved.{src.parent.name}.{step}")
+        manager.reload()
+        damaged.append(str(dest))
     if damaged:
         raise DamagedCheckpointError(
             f"no intact checkpoint in {manager.directory}; the damaged ones were moved to "

@@ -69,6 +69,16 @@ def barrier(name: str) -> None:
         multihost_utils.sync_global_devices(f"hmt_jax.{name}")
 
 
+def any_process(flag: bool) -> bool:
+    """Whether ``flag`` holds on any process of a multi-host run (each process calls it; it
+    waits for all of them, as a barrier)."""
+    if jax.process_count() == 1:
+        return bool(flag)
+    from jax.experimental import multihost_utils
+
+    return bool(np.asarray(multihost_utils.process_allgather(np.int32(bool(flag)))).any())
+
+
 @contextlib.contextmanager
 def primary_first(name: str):
     """Runs the block on process 0 first, then on the others (e.g. building a dataset once

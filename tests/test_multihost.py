@@ -15,7 +15,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from hmt_jax.testing import REPO, two_cpu_devices_env
+from hmt_jax.testing import REPO, TRAIN_WITH_SIGNAL, two_cpu_devices_env
 
 # GG-CNN2 (BatchNorm, 64 px): what is tested is the data parallelism, and its train step
 # compiles in seconds where the tiny HMT's takes ~40 s in each of the three processes.
@@ -55,12 +55,19 @@ def data_dir(tmp_path_factory):
     return d
 
 
-def _train(workdir, data_dir, env, **kw):
+def _train(workdir, data_dir, env, *extra, kill_at=None, **kw):
+    # kill_at: SIGKILL the process after that step, once its checkpoint is on disk
+    # (hmt_jax.testing.TRAIN_WITH_SIGNAL), as a machine that dies.
+    if kill_at is None:
+        head = [str(REPO / "train.py")]
+    else:
+        head = ["-c", TRAIN_WITH_SIGNAL, str(REPO), str(kill_at), "SIGKILL"]
     return subprocess.Popen(
         [
             sys.executable,
-            str(REPO / "train.py"),
+            *head,
             *ARGS,
+            *extra,
             "--data-dir",
             str(data_dir),
             "--workdir",
@@ -75,7 +82,7 @@ def _train(workdir, data_dir, env, **kw):
     )
 
 
-def _wait(*procs, timeout=900):
+def _wait(*procs, timeout=900, status=0):
     outs = []
     for p in procs:
         try:
@@ -86,8 +93,34 @@ def _wait(*procs, timeout=900):
             raise
         outs.append((p.returncode, out, err))
     for rc, _out, err in outs:
-        assert rc == 0, f"train.py failed ({rc}):\n{err[-3000:]}"
+        assert rc == status, f"train.py ended {rc}, not {status}:\n{err[-3000:]}"
     return outs
+
+
+def _two_processes(workdir, data_dir, *extra, kill_at=None):
+    """train.py in two processes of one device each, launched by environment variables."""
+    port = _free_port()
+    return [
+        _train(
+            workdir,
+            data_dir,
+            _env(
+                JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
+                JAX_NUM_PROCESSES="2",
+                JAX_PROCESS_ID=str(i),
+            ),
+            *extra,
+            kill_at=kill_at,
+        )
+        for i in range(2)
+    ]
+
+
+@pytest.fixture(scope="module")
+def two_process_run(data_dir, tmp_path_factory):
+    """An uninterrupted 2-process run: (workdir, each process's (status, stdout, stderr))."""
+    two = tmp_path_factory.mktemp("two_processes") / "run"
+    return two, _wait(*_two_processes(two, data_dir))
 
 
 def _params(workdir: Path):
@@ -107,26 +140,14 @@ def _metrics(workdir: Path) -> list[dict]:
     return [json.loads(x) for x in (workdir / "metrics.jsonl").read_text().splitlines() if x]
 
 
-def test_two_processes_train_what_one_process_with_two_devices_trains(data_dir, tmp_path):
+def test_two_processes_train_what_one_process_with_two_devices_trains(
+    data_dir, tmp_path, two_process_run
+):
     one = tmp_path / "one_process"
     ref = _train(one, data_dir, two_cpu_devices_env())
     _wait(ref)
 
-    two = tmp_path / "two_processes"
-    port = _free_port()
-    procs = [
-        _train(
-            two,
-            data_dir,
-            _env(
-                JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
-                JAX_NUM_PROCESSES="2",
-                JAX_PROCESS_ID=str(i),
-            ),
-        )
-        for i in range(2)
-    ]
-    outs = _wait(*procs)
+    two, outs = two_process_run
     # Process 0 alone reports; both see the whole validation split's count.
     assert "validation grasp accuracy" in outs[0][1]
     assert "validation grasp accuracy" in outs[1][1]
@@ -205,3 +226,39 @@ def test_environment_launch_needs_all_three_variables(monkeypatch):
     monkeypatch.setenv("JAX_PROCESS_ID", "0")
     with pytest.raises(ValueError, match="JAX_NUM_PROCESSES='two'"):
         parallel.maybe_initialize_distributed()
+
+
+def test_two_processes_killed_then_resumed_past_a_damaged_checkpoint_equal_uninterrupted(
+    data_dir, tmp_path, two_process_run
+):
+    """Both processes SIGKILLed after step 5 (checkpoints every step), the newest checkpoint
+    then damaged: the resumed 2-process run moves it aside once (process 0; every process
+    found it unreadable first), resumes both processes from step 4, mid-epoch, and ends with
+    the parameters and metrics rows of the uninterrupted run."""
+    straight, _ = two_process_run
+    killed = tmp_path / "killed"
+    every = ("--checkpoint-every-steps", "1")
+    outs = _wait(*_two_processes(killed, data_dir, *every, kill_at=5), status=-9)
+    assert "resumed" not in outs[0][2]
+    ckpts = killed / "checkpoints"
+    assert sorted(int(p.name) for p in ckpts.iterdir() if p.name.isdigit())[-1] == 5
+    files = sorted((ckpts / "5" / "state").rglob("d/*"), key=lambda p: p.stat().st_size)
+    files[-1].unlink()  # the largest data file lost
+    outs = _wait(*_two_processes(killed, data_dir, *every))
+    moved = killed / "damaged_checkpoints" / "checkpoints-5"
+    err0, err1 = outs[0][2], outs[1][2]
+    assert err0.count(f"moved it to {moved}") == 1 and "moved it to" not in err1
+    assert moved.is_dir()
+    assert "resumed from step 4" in err0 and "resumed from step 4" in err1
+    rows = [
+        [{k: v for k, v in r.items() if k != "images_per_s"} for r in _metrics(w)]
+        for w in (killed, straight)
+    ]
+    assert [r["step"] for r in rows[0]] == [3, 6] and rows[0] == rows[1]
+    (s1, p1), (s2, p2) = _params(killed), _params(straight)
+    assert s1 == s2 == 6
+    import jax
+
+    for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(p2), strict=True):
+        # Same program, same processes, same data in the same order: bit-identical.
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
