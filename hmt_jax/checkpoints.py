@@ -18,7 +18,14 @@ module is what keeps that safe:
   not at the next save an epoch later; its partial folder is removed.
 * ``restore_newest_intact``: a checkpoint that cannot be read back is moved aside (named on
   one line) and the one before it restored; ``discard_after`` then deletes the checkpoints
-  newer than that step (a best one), which the resumed run saves again.
+  newer than that step (a best one), which the resumed run saves again. In a multi-host run
+  the processes agree on the step, and process 0 alone moves a damaged one.
+* ``restore_or_explain``: a checkpoint that reads but does not fit the network restored into
+  it (another model) is one ``CheckpointMismatchError`` line naming the differing network
+  settings, not orbax's diff of the whole structure.
+* ``check_finite_model``: ``load_model`` (so evaluation, export, the predictor) refuses a
+  model with non-finite parameters, as a diverged run left them before the training step
+  kept its state finite.
 * ``stop_on_signals``: SIGINT / SIGTERM set a flag that the loop checks after each step; it
   then finishes the pending saves, saves the current step and raises ``TrainingInterrupted``
   saying what was kept. A second signal interrupts at once (the pending save is then left
