@@ -351,8 +351,6 @@ class GraspPredictor:
         for (r, c), a, length, q in zip(
             grasps.center, grasps.angle, grasps.length, grasps.quality, strict=True
         ):
-            if not (-0.5 <= r < h - 0.5 and -0.5 <= c < w - 0.5):
-                raise ValueError(f"grasp at pixel ({r:.1f}, {c:.1f}) is outside the {h}x{w} depth")
             ri, ci = int(round(r)), int(round(c))
             patch = depth[max(ri - half, 0) : ri + half + 1, max(ci - half, 0) : ci + half + 1]
             valid = patch[_valid_depth(patch)]

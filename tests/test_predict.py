@@ -189,15 +189,11 @@ def test_to_robot_refuses_a_bad_camera_and_depth_of_another_size():
         ValueError, match=r"depth is 100x100 px, the grasps were predicted on a 200x200"
     ):
         GraspPredictor.to_robot(g, np.full((100, 100), 0.8), good)
-    # Intrinsics of another resolution, and a grasp off the image.
+    # Intrinsics of another resolution.
     with pytest.raises(
         ValueError, match=r"principal point \(cx=100.0, cy=100.0\) lies outside the 80x60"
     ):
         GraspPredictor.to_robot(_grasps([(20, 20)], [0.0], [10.0]), np.full((60, 80), 0.8), good)
-    with pytest.raises(ValueError, match=r"grasp at pixel \(250.0, 140.0\) is outside the 200x200"):
-        GraspPredictor.to_robot(
-            _grasps([(250, 140)], [0.0], [10.0]), np.full((200, 200), 0.8), good
-        )
     (a,) = GraspPredictor.to_robot(g, np.full((200, 200), 0.8), good)
     assert np.isfinite(a.position).all()
 
