@@ -95,12 +95,27 @@ def lever_config(name: str, seed: int) -> Config:
     return Config(**{**BASE, **LEVERS[name], "seed": seed})
 
 
+def check_reusable(run_dir: Path, config: Config) -> None:
+    """ValueError unless the finished run in ``run_dir`` trained ``config`` (its stored
+    config.json): after a lever is edited, its old run is not reported as the new one."""
+    saved = json.loads((run_dir / "config.json").read_text())
+    want = json.loads(json.dumps(config.to_dict()))  # tuples as the JSON's lists
+    diff = sorted(k for k in want if saved.get(k) != want[k])
+    if diff:
+        detail = ", ".join(f"{k}: {saved.get(k)!r} there, {want[k]!r} now" for k in diff)
+        raise ValueError(
+            f"{run_dir} is a run of another configuration ({detail}): delete it or choose "
+            "another --workdir"
+        )
+
+
 def run(name: str, seed: int, workdir: Path) -> dict:
     from hmt_jax.train_lib import train_and_evaluate
 
     run_dir = workdir / f"{name}-s{seed}"
     done = run_dir / "report.json"
     if done.exists():
+        check_reusable(run_dir, lever_config(name, seed))
         print(f"{run_dir.name}: reusing {done}", file=sys.stderr)
         return json.loads(done.read_text())
     t0 = time.perf_counter()

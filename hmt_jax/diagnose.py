@@ -11,7 +11,7 @@ validation scenes) and ``loss_terms.png`` (every loss term per round, from the r
 
 * ``causes``: each image's top-1 grasp classed by :func:`failure_cause` (success, no
   detection, wrong location, angle off, opening off, angle and opening off, position offset),
-  and ``near_miss``: failures whose best IoU was in (0.2, 0.25];
+  and ``near_miss``: failures whose best IoU was within 0.05 below the run's threshold;
 * ``on_object``: how often the top-1 centre lies on an object (datasets with a ``mask``);
 * ``positive_pixels``: at the target's grasp pixels, the fraction whose predicted angle is
   within 30 degrees of the target's, the median angle error, and the median ratio of the
@@ -193,17 +193,21 @@ def diagnose_split(
     name="val",
     target_maps: bool = False,
     rank: str = "quality",
+    iou_threshold: float = 0.25,
+    iou_mode: str = "raster",
 ):
     """Scores ``task``'s validation split with ``fwd`` (image batch -> (B, H, W, 4)) and
-    classifies every result, its peaks ranking ``rank`` (``Config.rank``); ``target_maps``:
-    also scores the split's own target maps (ranked by quality), per quality drawing.
-    -> (summary dict, figure paths)."""
+    classifies every result, its peaks ranking ``rank`` (``Config.rank``) and a match needing
+    ``iou_threshold`` (``Config.iou_threshold``, ``iou_mode``: the run's own metric);
+    ``target_maps``: also scores the split's own target maps (ranked by quality), per quality
+    drawing. -> (summary dict, figure paths)."""
     from hmt_jax.evaluation import maps_from_prediction, score_predictions
     from hmt_jax.figures import batch_grasp_figure, save_png
     from hmt_jax.grasp.targets import training_targets
 
     causes = dict.fromkeys(CAUSES, 0)
     near_miss, on_object, with_mask, count = 0, 0, 0, 0
+    match = dict(iou_threshold=iou_threshold, iou_mode=iou_mode)
     angles, widths, targets, paths = [], [], [], []
     openings, successes = [], []
     target_hits = dict.fromkeys(QUALITY_TARGETS, 0)
@@ -211,7 +215,7 @@ def diagnose_split(
         pred = np.asarray(fwd(batch["image"]))
         valid = np.asarray(batch["valid"])
         success, max_iou, det = score_predictions(
-            pred, batch["gt_points"], batch["gt_count"], num_grasps=1, rank=rank
+            pred, batch["gt_points"], batch["gt_count"], num_grasps=1, rank=rank, **match
         )
         q, angle, width = maps_from_prediction(pred)
         masks = _masks_for(task, batch["index"][valid])
@@ -219,7 +223,8 @@ def diagnose_split(
         for quality in target_hits if target_maps else ():
             # Each drawing's perfect maps of the batch, scored as one batch of predictions.
             perfect = training_targets(gt_points, gt_count, pred.shape[1:3], quality=quality)
-            target_hits[quality] += int(score_predictions(perfect, gt_points, gt_count)[0].sum())
+            hits = score_predictions(perfect, gt_points, gt_count, **match)[0]
+            target_hits[quality] += int(hits.sum())
         for i in np.flatnonzero(valid):
             n = int(batch["gt_count"][i])
             gt = batch["gt_points"][i][:n]
@@ -239,9 +244,13 @@ def diagnose_split(
                 on = bool(mask[r, c] > 0)
                 on_object += on
                 with_mask += 1
-            cause = "success" if success[i] else failure_cause(d, gt, on_object=on)
+            cause = (
+                "success"
+                if success[i]
+                else failure_cause(d, gt, on_object=on, threshold=iou_threshold)
+            )
             causes[cause] += 1
-            near_miss += (not success[i]) and 0.2 < max_iou[i, 0] <= 0.25
+            near_miss += (not success[i]) and iou_threshold - 0.05 < max_iou[i, 0] <= iou_threshold
             count += 1
             if cause != "success" and out_dir is not None and len(paths) < figures:
                 top = batch_grasp_figure(batch, i, q[i], angle[i], width[i], d, note=cause)
@@ -314,15 +323,17 @@ def diagnose(
         return jit_fwd(model, x)
 
     report = {"checkpoint": str(ckpt), "config": config.to_dict()}
+    # The run's own ranking and match rule (the rectangle metric's IoU threshold and mode).
+    metric = dict(rank=config.rank, iou_threshold=config.iou_threshold, iou_mode=config.iou_mode)
     report["val"], val_figs = diagnose_split(
-        fwd, task, figures=figures, out_dir=out_dir, target_maps=True, rank=config.rank
+        fwd, task, figures=figures, out_dir=out_dir, target_maps=True, **metric
     )
     if train_examples:
         source = task.source if task.train_source is None else task.train_source
         train_task = dataclasses.replace(
             task, source=source, val_indices=task.train_indices[:train_examples]
         )
-        report["train"], _ = diagnose_split(fwd, train_task, name="train", rank=config.rank)
+        report["train"], _ = diagnose_split(fwd, train_task, name="train", **metric)
     report["figures"] = val_figs
     metrics_path = run / "metrics.jsonl"
     if metrics_path.exists():

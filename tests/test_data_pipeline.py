@@ -260,3 +260,34 @@ def test_diagnosis_scores_the_target_maps_as_a_perfect_network_would(data_dir):
         assert summary["accuracy"] == summary["target_maps"][quality] >= 0.8
         # Below 1 only where the evaluator's smoothing (sigma 2) mixes neighbouring strips.
         assert summary["positive_pixels"]["angle_within_30deg"] > 0.85
+
+
+def test_diagnosis_scores_with_the_runs_own_iou_threshold(data_dir):
+    """The same perfect maps judged with a stricter threshold succeed less often, and the
+    failure causes use that threshold too (a run with --iou-threshold 0.6 is diagnosed by
+    its own metric, not the default 0.25)."""
+    from hmt_jax.diagnose import diagnose_split
+    from hmt_jax.grasp.targets import training_targets
+
+    task = _task(data_dir)
+    maps = []
+    for b in task.eval_batches():
+        maps.append(
+            np.stack(
+                [
+                    training_targets(p[:k], k, (224, 224))
+                    for p, k in zip(b["gt_points"], b["gt_count"], strict=True)
+                ]
+            )
+        )
+
+    def replay():
+        it = iter(maps)
+        return lambda x: next(it)
+
+    loose, _ = diagnose_split(replay(), task, target_maps=True)
+    strict, _ = diagnose_split(replay(), task, target_maps=True, iou_threshold=0.6)
+    assert strict["accuracy"] < loose["accuracy"]
+    assert strict["target_maps"]["binary"] == round(strict["accuracy"] * strict["count"])
+    assert sum(strict["causes"].values()) == strict["count"]
+    assert strict["causes"]["success"] < loose["causes"]["success"]

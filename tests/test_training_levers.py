@@ -197,6 +197,35 @@ def test_every_lever_is_a_valid_config():
     assert differ == set(), {k: (default[k], lever[k]) for k in differ}
 
 
+def test_a_finished_lever_run_of_another_configuration_is_not_reused(tmp_path):
+    """A lever edited after its run: the stored config.json differs, and the benchmark says
+    which fields instead of reporting the old run as the new lever."""
+    import json
+
+    spec = importlib.util.spec_from_file_location(
+        "train_levers", REPO / "benchmarks" / "train_levers.py"
+    )
+    levers = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(levers)
+    run_dir = tmp_path / "reference-s0"
+    run_dir.mkdir()
+    cfg = levers.lever_config("reference", 0)
+    (run_dir / "config.json").write_text(json.dumps(cfg.to_dict()))
+    (run_dir / "report.json").write_text(json.dumps({"accuracy": 0.4}))
+    assert levers.run("reference", 0, tmp_path) == {"accuracy": 0.4}  # the same: reused
+    edited = {**cfg.to_dict(), "lr": cfg.lr * 2}
+    (run_dir / "config.json").write_text(json.dumps(edited))
+    with pytest.raises(ValueError, match="another configuration .*lr"):
+        levers.run("reference", 0, tmp_path)
+
+
+def test_failure_cause_judges_with_the_given_iou_threshold():
+    gt = np.stack([_rect(50, 50, 0.0, 40, 20)])
+    shifted = np.array([58.0, 50.0, 0.0, 40.0, 20.0])  # IoU 0.43 with the label
+    assert failure_cause(shifted, gt) == "success"
+    assert failure_cause(shifted, gt, threshold=0.6) == "position offset"
+
+
 def test_top1_opening_bands():
     gt = np.stack([_rect(20, 20, 0.0, 30.0, 10.0), _rect(60, 60, 0.0, 90.0, 20.0)])
     assert nearest_label_opening(np.array([22.0, 18.0, 0, 40, 20]), gt) == pytest.approx(30.0)
