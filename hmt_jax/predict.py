@@ -352,7 +352,12 @@ class GraspPredictor:
             grasps.center, grasps.angle, grasps.length, grasps.quality, strict=True
         ):
             ri, ci = int(round(r)), int(round(c))
-            patch = depth[max(ri - half, 0) : ri + half + 1, max(ci - half, 0) : ci + half + 1]
+            # Clipped to the image at both ends: a negative stop would slice from the other
+            # end (a centre above the image read most of it).
+            h, w = depth.shape
+            r0, r1 = min(max(ri - half, 0), h), min(max(ri + half + 1, 0), h)
+            c0, c1 = min(max(ci - half, 0), w), min(max(ci + half + 1, 0), w)
+            patch = depth[r0:r1, c0:c1]
             valid = patch[_valid_depth(patch)]
             if valid.size == 0:
                 raise ValueError(

@@ -61,6 +61,13 @@ def test_to_robot_median_ignores_outliers_and_reports_missing_depth():
     depth[115:126, 135:146] = np.nan
     with pytest.raises(ValueError, match=r"no valid depth .* \(120.0, 140.0\)"):
         GraspPredictor.to_robot(_grasps([(120, 140)], [0.0], [10.0]), depth, cam)
+    # A centre beyond the image reads no pixel: no depth there, not some other region's.
+    depth = np.full((200, 200), 0.8)
+    for centre in ((-40, 100), (100, -40), (260, 100), (100, 260)):
+        with pytest.raises(ValueError, match="no valid depth"):
+            GraspPredictor.to_robot(_grasps([centre], [0.0], [10.0]), depth, cam)
+    (edge,) = GraspPredictor.to_robot(_grasps([(-1, 100)], [0.0], [10.0]), depth, cam)
+    assert edge.depth_m == pytest.approx(0.8)  # 1 px beyond: the window still holds rows 0-1
 
 
 def test_predict_undoes_crop_and_resize():

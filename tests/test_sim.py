@@ -68,8 +68,11 @@ class FixedPolicy(Policy):
         px = CameraConfig().metres_per_px
         r = rows.mean() - self.offset[1] / px  # image rows run along world -y
         c = cols.mean() + self.offset[0] / px
-        grasp = GraspPredictor.to_robot(pixel_grasp((r, c), 0.0, 60.0), obs.depth, obs.camera)[0]
-        return Proposal(grasp, (r, c), 0.0, 60.0, np.zeros((4, 2)))
+        try:
+            grasp = GraspPredictor.to_robot(pixel_grasp((r, c), 0.0, 60.0), obs.depth, obs.camera)
+        except ValueError:  # aimed beyond the image: nothing to grasp there
+            return None
+        return Proposal(grasp[0], (r, c), 0.0, 60.0, np.zeros((4, 2)))
 
 
 # --------------------------------------------------------------------------- geometry
@@ -280,7 +283,7 @@ def test_runner_tells_the_policy_each_outcome_and_each_new_scene(box_dir):
 
     cfg = runner.SimConfig(scenario="light", scenes=2, num_objects=1, max_failures=2,
                            objects_dir=str(box_dir))  # fmt: skip
-    runner.run(cfg, policy=Recording(offset=(0.0, 0.3)), progress=False)
+    runner.run(cfg, policy=Recording(offset=(0.0, 0.12)), progress=False)  # beside the box
     assert calls == ["reset", False, False, "reset", False, False]
 
 
