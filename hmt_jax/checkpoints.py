@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 from hmt_jax.cli import RunError, UserError
+from hmt_jax.config import NETWORK_FIELDS
 
 # orbax writes step N to "N.orbax-checkpoint-tmp..." and renames it to "N" when complete.
 TMP_MARK = ".orbax-checkpoint-tmp"
@@ -250,23 +251,6 @@ def restore_state(path_or_manager, abstract_state, step=None, iterator=None):
     return restored["state"], restored["meta"]
 
 
-# The Config fields that shape the network: a checkpoint's own, whatever config evaluates it.
-NETWORK_FIELDS = (
-    "model",
-    "preset",
-    "modality",
-    "image_size",
-    "use_cnn",
-    "use_transformer",
-    "use_mamba",
-    "use_skips",
-    "d_state",
-    "ssm_expand",
-    "channel_size",
-    "dropout",
-)
-
-
 def _locate(checkpoint: Path, step: int | None = None):
     """-> (its orbax manager, the step to read) of a manager dir or a step dir."""
     import orbax.checkpoint as ocp
@@ -306,7 +290,7 @@ def load_model(checkpoint: str | Path, config=None, step: int | None = None):
     from flax import nnx
 
     from hmt_jax.config import Config
-    from hmt_jax.train_lib import init_state
+    from hmt_jax.state import init_state
 
     manager, step = _locate(Path(checkpoint).absolute(), step)
     manager_dir = Path(manager.directory)

@@ -40,6 +40,10 @@ class UserError(Exception):
     """An error the user fixes by changing the command or its inputs (exit status 2)."""
 
 
+class RunConflictError(UserError):
+    """A run folder holds a run of another configuration (a grid's cell, a lever's report)."""
+
+
 class RunError(RuntimeError):
     """A run that could not go on (exit status 1): the message says why and what was kept."""
 

@@ -102,6 +102,58 @@ WIDTH_SCALE = 150.0
 ABLATIONS = ("use_cnn", "use_transformer", "use_mamba", "use_skips")
 
 
+# The Config fields that shape the network: a checkpoint's own, whatever config evaluates it.
+NETWORK_FIELDS = (
+    "model",
+    "preset",
+    "modality",
+    "image_size",
+    "use_cnn",
+    "use_transformer",
+    "use_mamba",
+    "use_skips",
+    "d_state",
+    "ssm_expand",
+    "channel_size",
+    "dropout",
+)
+
+
+def _flag(field: str) -> str:
+    return "--" + field.replace("_", "-")
+
+
+# Each Config field with a fixed set of values, and the set (an error names them).
+CHOICES = {
+    "dataset": tuple(DATASET_DEFAULTS),
+    "modality": MODALITIES,
+    "split": SPLITS,
+    "model": MODELS,
+    "preset": PRESETS,
+    "scan_impl": SCAN_IMPLS,
+    "iou_mode": IOU_MODES,
+    "lr_schedule": LR_SCHEDULES,
+    "loss": LOSS_WEIGHTINGS,
+    "quality_target": QUALITY_TARGETS,
+    "rank": RANKINGS,
+}
+# Each integer Config field with a lower bound (None, where a field allows it: unset).
+AT_LEAST = {
+    "train_scenes": 0,
+    "folds": 1,
+    "epochs": 1,
+    "batch_size": 1,
+    "eval_batch_size": 1,
+    "num_grasps": 1,
+    "max_steps_per_epoch": 0,
+    "checkpoint_every_steps": 0,
+    "num_workers": 0,
+    "keep_checkpoints": 1,
+    "max_consecutive_nonfinite": 1,
+    "image_size": 1,
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
     # Data.
@@ -181,47 +233,32 @@ class Config:
     def __post_init__(self):
         if self.image_size is None:
             object.__setattr__(self, "image_size", PRESET_IMAGE_SIZE.get(self.preset, 224))
+        self._check_finite()
+        self._check_choices()
+        self._check_ranges()
+        self._check_network()
+        self._check_data()
 
-        def bad(field, value, allowed):
-            raise ValueError(f"--{field.replace('_', '-')} {value!r}: choose from {allowed}")
-
+    def _check_finite(self):
         # NaN passes every comparison below unnoticed (and trains a NaN model).
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             if isinstance(value, float) and not math.isfinite(value):
-                raise ValueError(f"--{f.name.replace('_', '-')} {value}: must be a finite number")
+                raise ValueError(f"{_flag(f.name)} {value}: must be a finite number")
 
-        if self.dataset not in DATASET_DEFAULTS:
-            bad("dataset", self.dataset, tuple(DATASET_DEFAULTS))
-        if self.modality not in MODALITIES:
-            bad("modality", self.modality, MODALITIES)
-        if self.split not in SPLITS:
-            bad("split", self.split, SPLITS)
-        if self.model not in MODELS:
-            bad("model", self.model, MODELS)
-        if self.preset not in PRESETS:
-            bad("preset", self.preset, PRESETS)
-        if self.scan_impl not in SCAN_IMPLS:
-            bad("scan_impl", self.scan_impl, SCAN_IMPLS)
-        if self.iou_mode not in IOU_MODES:
-            bad("iou_mode", self.iou_mode, IOU_MODES)
-        if self.lr_schedule not in LR_SCHEDULES:
-            bad("lr_schedule", self.lr_schedule, LR_SCHEDULES)
-        if self.loss not in LOSS_WEIGHTINGS:
-            bad("loss", self.loss, LOSS_WEIGHTINGS)
-        if self.quality_target not in QUALITY_TARGETS:
-            bad("quality_target", self.quality_target, QUALITY_TARGETS)
-        if self.rank not in RANKINGS:
-            bad("rank", self.rank, RANKINGS)
-        if self.zoom is not None:
-            zoom = tuple(float(z) for z in self.zoom)
-            if len(zoom) != 2 or not 0.0 < zoom[0] <= zoom[1] <= 1.0:
-                raise ValueError(f"--zoom {self.zoom!r}: two values lo hi with 0 < lo <= hi <= 1")
-            object.__setattr__(self, "zoom", zoom)
+    def _check_choices(self):
+        for name, allowed in CHOICES.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{_flag(name)} {getattr(self, name)!r}: choose from {allowed}")
+
+    def _check_network(self):
+        """The fields that shape the network apply to the network they belong to."""
         ablated = [name for name in ABLATIONS if not getattr(self, name)]
         if ablated and self.model != "hmt":
             flags = " ".join(f"--no-{name[4:]}" for name in ablated)
             raise ValueError(f"{flags}: ablations apply to --model hmt only, not {self.model!r}")
+        if not (self.use_cnn or self.use_transformer or self.use_mamba):
+            raise ValueError("--no-cnn --no-transformer --no-mamba: keep at least one branch")
         for f in SSM_FIELDS:
             value = getattr(self, f)
             if value is not None and self.model != "hmt":
@@ -230,51 +267,41 @@ class Config:
                 # with another --model is refused by for_dataset
                 object.__setattr__(self, f, None)
             elif value is not None and value < 1:
-                raise ValueError(f"--{f.replace('_', '-')} {value}: must be >= 1")
+                raise ValueError(f"{_flag(f)} {value}: must be >= 1")
         gr = [
             f for f in ("channel_size", "dropout", "init_weights") if getattr(self, f) is not None
         ]
         if gr and self.model != "grconvnet":
-            flags = " ".join(f"--{f.replace('_', '-')}" for f in gr)
+            flags = " ".join(_flag(f) for f in gr)
             raise ValueError(f"{flags}: apply to --model grconvnet only, not {self.model!r}")
-        if self.width_scale <= 0:
-            raise ValueError(f"--width-scale {self.width_scale}: must be > 0")
-        if not (self.use_cnn or self.use_transformer or self.use_mamba):
-            raise ValueError("--no-cnn --no-transformer --no-mamba: keep at least one branch")
-        if self.train_scenes < 0:
-            raise ValueError(f"--train-scenes {self.train_scenes}: must be >= 0")
+
+    def _check_data(self):
+        if self.zoom is not None:
+            zoom = tuple(float(z) for z in self.zoom)
+            if len(zoom) != 2 or not 0.0 < zoom[0] <= zoom[1] <= 1.0:
+                raise ValueError(f"--zoom {self.zoom!r}: two values lo hi with 0 < lo <= hi <= 1")
+            object.__setattr__(self, "zoom", zoom)
         if self.train_scenes and self.dataset != "synthetic_grasp":
             raise ValueError(
                 f"--train-scenes {self.train_scenes}: fresh scenes exist only for "
                 f"synthetic_grasp, not {self.dataset}"
             )
-        if self.folds < 1:
-            raise ValueError(f"--folds {self.folds}: must be >= 1")
         if self.fold is not None and not 0 <= self.fold < self.folds:
             raise ValueError(
                 f"--fold {self.fold}: must be in [0, {self.folds}) for --folds {self.folds}"
             )
-        if not 0.0 < self.val_fraction < 1.0:
-            raise ValueError(f"--val-fraction {self.val_fraction}: must be in (0, 1)")
-        for name in ("epochs", "batch_size", "eval_batch_size", "num_grasps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be >= 1")
-        if self.lr <= 0:
-            raise ValueError(f"--lr {self.lr}: must be > 0")
-        if not self.width_weight > 0:
-            raise ValueError(f"--width-weight {self.width_weight}: must be > 0")
-        for name, low in (
-            ("max_steps_per_epoch", 0),
-            ("checkpoint_every_steps", 0),
-            ("num_workers", 0),
-            ("keep_checkpoints", 1),
-            ("max_consecutive_nonfinite", 1),
-            ("image_size", 1),
-        ):
+
+    def _check_ranges(self):
+        for name, low in AT_LEAST.items():
             value = getattr(self, name)
             if value is not None and value < low:
                 hint = " (0: full epochs)" if name == "max_steps_per_epoch" else ""
-                raise ValueError(f"--{name.replace('_', '-')} {value}: must be >= {low}{hint}")
+                raise ValueError(f"{_flag(name)} {value}: must be >= {low}{hint}")
+        for name in ("width_scale", "lr", "width_weight"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{_flag(name)} {getattr(self, name)}: must be > 0")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f"--val-fraction {self.val_fraction}: must be in (0, 1)")
         if not 0.0 <= self.iou_threshold < 1.0:
             raise ValueError(f"--iou-threshold {self.iou_threshold}: must be in [0, 1)")
 

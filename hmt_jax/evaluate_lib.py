@@ -52,7 +52,7 @@ def measure_latency(model, config: Config, repeats: int = 20, warmup: int = 3) -
     }
 
 
-def _figures(model, config, data, n: int, out_dir: Path) -> list[str]:
+def write_figures(model, config, data, n: int, out_dir: Path) -> list[str]:
     paths = []
     fwd = nnx.jit(lambda m, x: m(x))
     for batch in data.eval_batches(pad_to_multiple=config.eval_batch_size):
@@ -123,7 +123,7 @@ def run_folder(path: Path, checkpoint: Path) -> Path:
 
 
 # The simulator's name for it (hmt_jax.sim.policies).
-_fold_checkpoints = find_checkpoints
+fold_checkpoints = find_checkpoints
 
 
 def config_for_evaluation(saved: Config, overrides: dict) -> Config:
@@ -183,7 +183,7 @@ def evaluate(
         if latency is None:
             latency = measure_latency(model, config)
         if figures and not fig_paths:
-            fig_paths = _figures(model, config, data, figures, out_dir)
+            fig_paths = write_figures(model, config, data, figures, out_dir)
     report = {
         "per_fold": per_fold,
         **aggregate_folds(per_fold),

@@ -122,7 +122,7 @@ def evaluate_weights(
 
     ``overrides``: Config fields (dataset, dataset_config, manual_dir, data_dir, split,
     num_grasps, iou_mode, width_scale, ...); None values are ignored."""
-    from hmt_jax.evaluate_lib import _figures, measure_latency
+    from hmt_jax.evaluate_lib import measure_latency, write_figures
     from hmt_jax.weights import load_weights_model
 
     if protocol not in PROTOCOLS:
@@ -154,7 +154,7 @@ def evaluate_weights(
         "per_fold": [fold],
         **aggregate_folds([fold]),
         "latency": measure_latency(net, config, repeats=5, warmup=1),
-        "figures": _figures(net, config, data, figures, out_dir) if figures else [],
+        "figures": write_figures(net, config, data, figures, out_dir) if figures else [],
         "protocol": {"name": protocol, **protocol_summary(config)},
         "per_image": per_image_records(result, names),
     }

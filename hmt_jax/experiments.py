@@ -39,6 +39,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from hmt_jax import cli
+from hmt_jax.cli import RunConflictError
 from hmt_jax.config import (
     DATASET_DEFAULTS,
     LOSS_WEIGHTINGS,
@@ -136,10 +137,6 @@ __all__ = [
     "table_json",
     "write_table",
 ]
-
-
-class RunConflictError(cli.UserError):
-    pass
 
 
 @dataclasses.dataclass(frozen=True)

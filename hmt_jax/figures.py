@@ -18,7 +18,7 @@ PRED_COLOUR = (230, 30, 30)
 PRED_JAW_COLOUR = (30, 30, 230)
 
 
-def _colourise(m: np.ndarray, lo: float, hi: float, colormap=cv2.COLORMAP_JET) -> np.ndarray:
+def colourise(m: np.ndarray, lo: float, hi: float, colormap=cv2.COLORMAP_JET) -> np.ndarray:
     """(H, W) float -> (H, W, 3) uint8 RGB with a fixed range so figures are comparable."""
     m = np.nan_to_num(np.asarray(m, np.float32), nan=lo)
     scaled = np.clip((m - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
@@ -26,7 +26,7 @@ def _colourise(m: np.ndarray, lo: float, hi: float, colormap=cv2.COLORMAP_JET) -
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def _polylines(img: np.ndarray, points: np.ndarray, colour, thickness=1):
+def polylines(img: np.ndarray, points: np.ndarray, colour, thickness=1):
     """points (M, 4, 2) in (row, col) -> closed polygons drawn on img (RGB, in place)."""
     for rect in np.asarray(points, np.float64):
         if not np.all(np.isfinite(rect)):
@@ -44,8 +44,8 @@ def grasp_figure(rgb, q, angle, width, pred_points, gt_points=None, title: str =
     rgb = np.ascontiguousarray(np.asarray(rgb, np.uint8)).copy()
     h, w = rgb.shape[:2]
     if gt_points is not None:
-        _polylines(rgb, gt_points, GT_COLOUR)
-    _polylines(rgb, pred_points, PRED_COLOUR, 2)
+        polylines(rgb, gt_points, GT_COLOUR)
+    polylines(rgb, pred_points, PRED_COLOUR, 2)
     for rect in np.asarray(pred_points, np.float64):  # mark the jaws (edges p1-p2, p3-p0)
         if np.all(np.isfinite(rect)):
             for a, b in ((1, 2), (3, 0)):
@@ -54,9 +54,9 @@ def grasp_figure(rgb, q, angle, width, pred_points, gt_points=None, title: str =
                 cv2.line(rgb, pa, pb, PRED_JAW_COLOUR, 2, lineType=cv2.LINE_AA)
     panels = [
         rgb,
-        _colourise(q, 0.0, 1.0),
-        _colourise(angle, -np.pi / 2, np.pi / 2, cv2.COLORMAP_HSV),
-        _colourise(width, 0.0, WIDTH_SCALE),
+        colourise(q, 0.0, 1.0),
+        colourise(angle, -np.pi / 2, np.pi / 2, cv2.COLORMAP_HSV),
+        colourise(width, 0.0, WIDTH_SCALE),
     ]
     labels = ["grasps" + (f" {title}" if title else ""), "quality", "angle", "width"]
     out = []

@@ -38,7 +38,7 @@ import math
 
 import numpy as np
 
-from hmt_jax.predict import CameraModel, PixelGrasps, RobotGrasp, _square_crop
+from hmt_jax.predict import CameraModel, PixelGrasps, RobotGrasp, square_crop
 
 
 @dataclasses.dataclass(frozen=True)
@@ -250,7 +250,7 @@ def map_candidates(
     if rank == "slack":
         score = score * (1.0 - np.clip(width[rr, cc] / width_scale, 0.0, 1.0))
     order = np.argsort(-score, kind="stable")[:num]
-    r0, c0, s = _square_crop(*image_shape)
+    r0, c0, s = square_crop(*image_shape)
     scale = s / size
     return [
         (

@@ -100,7 +100,7 @@ class RobotGrasp:
     pixel: tuple[float, float]  # (row, col) in the input image
 
 
-def _square_crop(h: int, w: int) -> tuple[int, int, int]:
+def square_crop(h: int, w: int) -> tuple[int, int, int]:
     s = min(h, w)
     return (h - s) // 2, (w - s) // 2, s
 
@@ -275,7 +275,7 @@ class GraspPredictor:
                 f"(its input is {self.size}x{self.size}; a smaller crop would be magnified "
                 "beyond the 2x of any training zoom, and no grasp is found in it)"
             )
-        r0, c0, s = _square_crop(h, w)
+        r0, c0, s = square_crop(h, w)
         S = self.size
         rgb_s = depth_s = None
         if rgb is not None and "rgb" in needs:

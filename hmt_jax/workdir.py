@@ -130,13 +130,13 @@ def _check_same_network(workdir: Path, saved: dict, config: Config) -> None:
     """Refuses (before anything is built or written) a change of settings that gives the
     network other parameters: its checkpoints cannot be restored into it, and orbax would
     say so in a diff of the whole structure, after the dataset is built."""
-    from hmt_jax.checkpoints import NETWORK_FIELDS
+    from hmt_jax.config import NETWORK_FIELDS
 
     fields = [f for f in NETWORK_FIELDS if f in saved]
     net_diff = config_differences({f: saved[f] for f in fields}, config, ignore=_not(fields))
     if not net_diff:
         return
-    from hmt_jax.train_lib import parameter_shapes
+    from hmt_jax.state import parameter_shapes
 
     try:
         old = config.replace(**{f: saved[f] for f in fields})

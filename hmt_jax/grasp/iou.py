@@ -40,10 +40,10 @@ def rect_iou(pred_points, gt_points, mode: str = "raster", angle_threshold: floa
     Returns:
       (...,) float64 IoU over the broadcast leading shape.
     """
-    return _rect_iou(pred_points, gt_points, mode, angle_threshold, None)
+    return rect_iou_where(pred_points, gt_points, mode, angle_threshold, None)
 
 
-def _rect_iou(pred_points, gt_points, mode, angle_threshold, valid):
+def rect_iou_where(pred_points, gt_points, mode, angle_threshold, valid):
     """rect_iou restricted to pairs where ``valid`` (broadcast shape, or None) is True."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -55,7 +55,7 @@ def _rect_iou(pred_points, gt_points, mode, angle_threshold, valid):
     lead = np.broadcast_shapes(a.shape[:-2], b.shape[:-2])
     if lead == ():  # one pair: compute it as a batch of one
         v = None if valid is None else np.reshape(valid, (1,))
-        return _rect_iou(a[None], b[None], mode, angle_threshold, v)[0]
+        return rect_iou_where(a[None], b[None], mode, angle_threshold, v)[0]
     cand = angle_gate(a, b, angle_threshold)  # (lead)
     if valid is not None:
         cand = cand & valid

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from hmt_jax.grasp.geometry import grasp_to_points
-from hmt_jax.grasp.iou import _rect_iou, rect_iou_reference
+from hmt_jax.grasp.iou import rect_iou_reference, rect_iou_where
 
 
 def detection_points(det) -> np.ndarray:
@@ -69,7 +69,7 @@ def match_grasps(det, det_count, gt_points, gt_count, *, threshold=0.25, mode="r
         return np.zeros((n, k)), np.zeros(n, dtype=bool)
     pts = detection_points(np.where(det_ok[..., None], det, 0.0))  # (N, K, 4, 2)
     valid = det_ok[:, :, None] & gt_ok[:, None, :]  # (N, K, M)
-    iou = _rect_iou(pts[:, :, None], gt[:, None], mode, np.pi / 6, valid)  # (N, K, M)
+    iou = rect_iou_where(pts[:, :, None], gt[:, None], mode, np.pi / 6, valid)  # (N, K, M)
     max_iou = np.where(valid, iou, 0.0).max(-1)
     success = ((max_iou > threshold) & det_ok).any(-1)
     return max_iou, success

@@ -325,9 +325,9 @@ def make_policy(
         )
         return net(predictor)
     if path.is_dir():
-        from hmt_jax.evaluate_lib import _fold_checkpoints
+        from hmt_jax.evaluate_lib import fold_checkpoints
 
-        checkpoint = _fold_checkpoints(path)[0][1]
+        checkpoint = fold_checkpoints(path)[0][1]
         return net(GraspPredictor.from_checkpoint(checkpoint, num_grasps))
     raise ValueError(
         f"--policy {spec}: not a run or checkpoint folder, .hmt, .onnx or .npz weights file"

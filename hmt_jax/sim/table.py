@@ -83,7 +83,7 @@ def cell_dir(workdir: Path, policy: str, scenario: str, planner: str = "") -> Pa
 def check_cell(path: Path, config: SimConfig) -> dict | None:
     """-> the finished results of ``path`` if they are of ``config``; None if not run;
     raises RunConflictError if the folder holds a run of another configuration."""
-    from hmt_jax.experiments import RunConflictError
+    from hmt_jax.cli import RunConflictError
 
     done = path / "results.json"
     if not done.exists():

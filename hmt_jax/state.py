@@ -1,0 +1,82 @@
+"""The network and its optimiser, built from a ``Config``: what training, checkpoints and the
+workdir's settings check share (a layer below all three, so none imports another for it).
+
+``build_model(config, rngs=...)`` -> the network; ``init_state(config)`` -> (graphdef, state)
+of a fresh (model, optimiser) pair; ``parameter_shapes`` -> {path: shape}, traced only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import optax
+from flax import nnx
+
+from hmt_jax.config import Config
+
+
+def build_model(config: Config, *, rngs: nnx.Rngs) -> nnx.Module:
+    """The network named by ``config.model`` for ``config``'s input channels and size."""
+    if config.model == "hmt":
+        from hmt_jax.models.hmt import HMT, HMTConfig
+
+        preset = HMTConfig.preset(config.preset)
+        mcfg = dataclasses.replace(
+            preset,
+            d_state=getattr(config, "d_state", None) or preset.d_state,
+            ssm_expand=getattr(config, "ssm_expand", None) or preset.ssm_expand,
+            in_channels=config.in_channels,
+            image_size=config.image_size,
+            scan_impl=config.scan_impl,
+            use_cnn=config.use_cnn,
+            use_transformer=config.use_transformer,
+            use_mamba=config.use_mamba,
+            use_skips=config.use_skips,
+        )
+        return HMT(mcfg, rngs=rngs)
+    from hmt_jax.models.grconvnet import build_baseline
+
+    return build_baseline(
+        config.model,
+        config.in_channels,
+        channel_size=getattr(config, "channel_size", None),
+        dropout=getattr(config, "dropout", None),
+        rngs=rngs,
+    )
+
+
+def parameter_shapes(config: Config) -> dict[str, tuple]:
+    """{path: shape} of the network ``config`` builds, traced without computing anything:
+    what two settings must agree on for a checkpoint of one to resume as the other."""
+    abstract = nnx.eval_shape(lambda: build_model(config, rngs=nnx.Rngs(0)))
+    flat = nnx.to_flat_state(nnx.state(abstract, nnx.Param))
+    return {"/".join(map(str, k)): tuple(v.shape) for k, v in flat}
+
+
+def learning_rate(config: Config, total_steps: int | None = None):
+    """Adam's step size: ``config.lr`` throughout ("constant", the paper's protocol), or
+    "cosine": a linear warm-up over the first 5% of ``total_steps`` to ``config.lr``, then a
+    cosine decay to 1% of it at ``total_steps``. Without ``total_steps`` (restoring a
+    checkpoint, where only the optimiser state's structure matters) a one-step schedule."""
+    if config.lr_schedule == "constant":
+        return config.lr
+    total = max(1, total_steps or 1)
+    return optax.warmup_cosine_decay_schedule(
+        init_value=0.0,
+        peak_value=config.lr,
+        warmup_steps=max(1, total // 20),
+        decay_steps=max(2, total),
+        end_value=0.01 * config.lr,
+    )
+
+
+def build_optimizer(
+    model: nnx.Module, config: Config, total_steps: int | None = None
+) -> nnx.Optimizer:
+    return nnx.Optimizer(model, optax.adam(learning_rate(config, total_steps)), wrt=nnx.Param)
+
+
+def init_state(config: Config, seed: int = 0, total_steps: int | None = None):
+    """-> (graphdef, state) of a fresh (model, optimiser) pair for ``config``."""
+    model = build_model(config, rngs=nnx.Rngs(seed))
+    return nnx.split((model, build_optimizer(model, config, total_steps)))
