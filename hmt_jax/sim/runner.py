@@ -124,9 +124,10 @@ class Worker:
     def run_scene(self, index: int, figures: int = 0, gif: int = 0) -> dict:
         """Builds and clears scene ``index``; -> its record (attempts, counts, timings) and,
         for the first ``figures`` / ``gif`` attempts, images (popped by the caller)."""
-        cfg, c = self.config, self.client
+        cfg = self.config
         t0 = time.perf_counter()
-        state = build_scene(c, cfg.scenario, self.objects, cfg.seed, index, cfg.num_objects)
+        state = build_scene(self.client, cfg.scenario, self.objects, cfg.seed, index,
+                            cfg.num_objects)  # fmt: skip
         build_s = time.perf_counter() - t0
         self.gripper.load()
         self.gripper.park()
@@ -140,15 +141,7 @@ class Worker:
             if max_attempts is not None and len(attempts) >= max_attempts:
                 break
             k = len(attempts)
-            t = _clock()
-            frame = render(c, cfg.camera, noise_rng)
-            render_s, render_cpu = _since(t)
-            obs = Observation(frame.rgb, frame.depth, frame.seg, self.camera, list(state.bodies))
-            t = _clock()
-            prop = self.policy.propose(obs, policy_rng)
-            policy_s, policy_cpu = _since(t)
-            timing = dict(render_s=render_s, policy_s=policy_s, physics_s=0.0)
-            timing.update(render_cpu_s=render_cpu, policy_cpu_s=policy_cpu, physics_cpu_s=0.0)
+            frame, prop, timing = self._observe(state, noise_rng, policy_rng)
             isolated_name = state.placed[0] if cfg.scenario == "isolated" else None
             record = {"scene": index, "attempt": k, "object": isolated_name, "success": False}
             if prop is None:
@@ -158,74 +151,18 @@ class Worker:
                 attempts.append(record)
                 failures += 1
                 continue
-            r, col = (int(round(v)) for v in prop.center)
-            h, w = frame.seg.shape
-            target = int(frame.seg[min(max(r, 0), h - 1), min(max(col, 0), w - 1)])
-            gif_this = gif and index < gif and k < gif
-            if gif_this:
-                self.gripper.on_frame = lambda: frames[-1].append(side_view(c, size=GIF_SIZE))
-                frames.append([])
+            gif_frames = None
+            if gif and index < gif and k < gif:
+                gif_frames = []
+                frames.append(gif_frames)
             want_image = figures and index < figures and k < figures
-            g = prop.grasp
-            before = poses(c, state.bodies)
-            t = _clock()
-            out = self.gripper.execute(
-                g.position,
-                g.yaw,
-                g.opening_m,
-                list(state.bodies),
-                side_view=(lambda: side_view(c)) if want_image else None,
-            )
-            self.gripper.on_frame = None
-            lifted = [state.bodies[b] for b in out.lifted]
-            # The object an attempt counts for: what it lifted, else what lay under its centre
-            # (its target; a collision also names what the hand hit).
-            under = state.bodies.get(target)
-            name = isolated_name or (lifted[0] if lifted else under)
-            contact = self._contact(out.contact, state)
-            for b in out.lifted:
-                self._remove(state, b)
+            out = self._attempt(state, frame, prop, record, timing, gif_frames, want_image)
             removed += len(out.lifted)
-            t_settle = time.perf_counter()
-            settle_s = settle(c, state.bodies, max_s=1.0, min_s=0.1) if state.bodies else 0.0
-            # Wall: the stepping alone; CPU: the whole execution and settling (with
-            # --figures / --gif it includes their side-view renders).
-            timing["physics_s"] = out.physics_s + time.perf_counter() - t_settle
-            timing["physics_cpu_s"] = _since(t)[1]
-            lost = remove_lost(c, state)
-            scene_moved = moved(c, before, state.bodies)
             failures = 0 if out.success else failures + 1
-            self.policy.outcome(prop, out.success)
-            record.update(
-                object=name,
-                success=out.success,
-                cause=out.cause,
-                grasp_px=[*prop.center, prop.angle, prop.length_px],
-                grasp_world=[*(float(v) for v in g.position), g.yaw, g.opening_m],
-                quality=g.quality,
-                policy_info=prop.info,
-                target=under,
-                hit=contact["body"] if contact else None,
-                contact=contact,
-                opening_m=out.opening_m,
-                pad_z_m=out.pad_z_m,
-                lifted=lifted,
-                lost=lost,
-                scene_moved_m=scene_moved if math.isfinite(scene_moved) else None,
-                sim_s=out.sim_s + settle_s,
-                timing=timing,
-            )
             attempts.append(record)
             if want_image:
-                images.append(
-                    dict(
-                        rgb=frame.rgb,
-                        depth=frame.depth,
-                        corners=prop.corners,
-                        side=out.side_view,
-                        record=record,
-                    )
-                )
+                images.append(dict(rgb=frame.rgb, depth=frame.depth, corners=prop.corners,
+                                   side=out.side_view, record=record))  # fmt: skip
         if not state.bodies:
             ended = "clear"
         elif failures >= cfg.max_failures:
@@ -246,6 +183,78 @@ class Worker:
             "_images": images,
             "_frames": [f for f in frames if f],
         }
+
+    def _observe(self, state, noise_rng, policy_rng):
+        """A frame of the scene and the policy's proposal for it (None: no grasp), timed."""
+        t = _clock()
+        frame = render(self.client, self.config.camera, noise_rng)
+        render_s, render_cpu = _since(t)
+        obs = Observation(frame.rgb, frame.depth, frame.seg, self.camera, list(state.bodies))
+        t = _clock()
+        prop = self.policy.propose(obs, policy_rng)
+        policy_s, policy_cpu = _since(t)
+        timing = dict(render_s=render_s, policy_s=policy_s, physics_s=0.0)
+        timing.update(render_cpu_s=render_cpu, policy_cpu_s=policy_cpu, physics_cpu_s=0.0)
+        return frame, prop, timing
+
+    def _attempt(self, state, frame, prop, record, timing, gif_frames, want_image):
+        """Executes ``prop`` on the scene (lifted objects leave it, the rest settle) and fills
+        ``record`` and ``timing``; -> the gripper's outcome. ``gif_frames``: a list that gets
+        the attempt's side views (None: no GIF of it)."""
+        c = self.client
+        r, col = (int(round(v)) for v in prop.center)
+        h, w = frame.seg.shape
+        target = int(frame.seg[min(max(r, 0), h - 1), min(max(col, 0), w - 1)])
+        if gif_frames is not None:
+            self.gripper.on_frame = lambda: gif_frames.append(side_view(c, size=GIF_SIZE))
+        g = prop.grasp
+        before = poses(c, state.bodies)
+        t = _clock()
+        out = self.gripper.execute(
+            g.position,
+            g.yaw,
+            g.opening_m,
+            list(state.bodies),
+            side_view=(lambda: side_view(c)) if want_image else None,
+        )
+        self.gripper.on_frame = None
+        lifted = [state.bodies[b] for b in out.lifted]
+        # The object an attempt counts for: what it lifted, else what lay under its centre
+        # (its target; a collision also names what the hand hit).
+        under = state.bodies.get(target)
+        name = record["object"] or (lifted[0] if lifted else under)
+        contact = self._contact(out.contact, state)
+        for b in out.lifted:
+            self._remove(state, b)
+        t_settle = time.perf_counter()
+        settle_s = settle(c, state.bodies, max_s=1.0, min_s=0.1) if state.bodies else 0.0
+        # Wall: the stepping alone; CPU: the whole execution and settling (with
+        # --figures / --gif it includes their side-view renders).
+        timing["physics_s"] = out.physics_s + time.perf_counter() - t_settle
+        timing["physics_cpu_s"] = _since(t)[1]
+        lost = remove_lost(c, state)
+        scene_moved = moved(c, before, state.bodies)
+        self.policy.outcome(prop, out.success)
+        record.update(
+            object=name,
+            success=out.success,
+            cause=out.cause,
+            grasp_px=[*prop.center, prop.angle, prop.length_px],
+            grasp_world=[*(float(v) for v in g.position), g.yaw, g.opening_m],
+            quality=g.quality,
+            policy_info=prop.info,
+            target=under,
+            hit=contact["body"] if contact else None,
+            contact=contact,
+            opening_m=out.opening_m,
+            pad_z_m=out.pad_z_m,
+            lifted=lifted,
+            lost=lost,
+            scene_moved_m=scene_moved if math.isfinite(scene_moved) else None,
+            sim_s=out.sim_s + settle_s,
+            timing=timing,
+        )
+        return out
 
     @staticmethod
     def _contact(contact, state) -> dict | None:
@@ -647,14 +656,14 @@ def attempt_figure(image: dict, camera: CameraConfig) -> np.ndarray:
     """RGB and depth with the executed grasp drawn, and the side view after the lift."""
     import cv2
 
-    from hmt_jax.figures import PRED_COLOUR, PRED_JAW_COLOUR, _colourise, _polylines
+    from hmt_jax.figures import PRED_COLOUR, PRED_JAW_COLOUR, colourise, polylines
 
     rgb = np.ascontiguousarray(image["rgb"]).copy()
     height = np.where(image["depth"] > 0, camera.height_m - image["depth"], np.nan)
-    depth = _colourise(height, 0.0, 0.25)  # height above the table, 0-25 cm
+    depth = colourise(height, 0.0, 0.25)  # height above the table, 0-25 cm
     corners = np.asarray(image["corners"])[None]
     for panel in (rgb, depth):
-        _polylines(panel, corners, PRED_COLOUR, 2)
+        polylines(panel, corners, PRED_COLOUR, 2)
         for a, b in ((1, 2), (3, 0)):
             pa = tuple(int(v) for v in np.round(corners[0, a, ::-1]))
             pb = tuple(int(v) for v in np.round(corners[0, b, ::-1]))
