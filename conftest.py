@@ -29,3 +29,14 @@ def jacquard_samples() -> Path:
     if not JACQUARD_SAMPLES.is_dir():
         pytest.skip(f"real Jacquard samples not found at {JACQUARD_SAMPLES} (../shared absent)")
     return JACQUARD_SAMPLES
+
+
+@pytest.fixture(scope="session")
+def smoke_data_dir(tmp_path_factory) -> Path:
+    """A TFDS data dir holding ``synthetic_grasp`` ``smoke`` (48 scenes), built once per test
+    process for every module that trains on it; tests read it and never write into it."""
+    from hmt_jax.data import prepare
+
+    d = tmp_path_factory.mktemp("tfds")
+    prepare("synthetic_grasp", d, None, "smoke")
+    return d

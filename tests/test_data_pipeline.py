@@ -10,16 +10,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from hmt_jax.data import make_task, prepare
+from hmt_jax.data import make_task
 from hmt_jax.data.transforms import PROTOCOLS
 from hmt_jax.grasp.io import read_jacquard_grasps
 
 
 @pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("tfds")
-    prepare("synthetic_grasp", d, config="smoke")
-    return d
+def data_dir(smoke_data_dir):
+    return smoke_data_dir  # conftest.py
 
 
 def _task(data_dir, **kw):

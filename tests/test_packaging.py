@@ -49,7 +49,7 @@ def wheel(tmp_path_factory) -> Path:
 def test_a_wheel_outside_the_repository_builds_synthetic_grasp_and_trains(wheel, tmp_path):
     """The installed package (not the clone) holds the dataset builders: a venv with the
     wheel alone, run from a folder outside the repository, builds synthetic_grasp and trains
-    two steps of the tiny model."""
+    two steps of GG-CNN2."""
     venv = tmp_path / "venv"
     # The dependencies come from this environment (--system-site-packages); hmt_jax from
     # the wheel, installed into the venv, which Python searches first.
@@ -66,8 +66,10 @@ def test_a_wheel_outside_the_repository_builds_synthetic_grasp_and_trains(wheel,
         from hmt_jax.data import prepare
         from hmt_jax.train_lib import train_and_evaluate
         prepare("synthetic_grasp", "tfds", config="smoke")
+        # GG-CNN2 compiles in seconds (the tiny HMT in tens): what is tested is the install.
         cfg = Config(dataset="synthetic_grasp", dataset_config="smoke", data_dir="tfds",
-                     preset="tiny", batch_size=2, epochs=1, max_steps_per_epoch=2, lr=1e-3)
+                     model="ggcnn2", preset="tiny", batch_size=2, epochs=1,
+                     max_steps_per_epoch=2, lr=1e-3)
         report = train_and_evaluate(cfg, "run")
         print(json.dumps({"file": hmt_jax.__file__, "step": report["step"]}))
         """

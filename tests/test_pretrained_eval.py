@@ -46,12 +46,8 @@ def fixture_views(fx, jacquard_samples, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def smoke_dir(tmp_path_factory):
-    from hmt_jax.data import prepare
-
-    d = tmp_path_factory.mktemp("tfds")
-    prepare("synthetic_grasp", d, None, "smoke")
-    return d
+def smoke_dir(smoke_data_dir):
+    return smoke_data_dir  # conftest.py
 
 
 @pytest.fixture(scope="module")

@@ -40,12 +40,8 @@ import train  # noqa: E402
 
 
 @pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    from hmt_jax.data import prepare
-
-    d = tmp_path_factory.mktemp("tfds")
-    prepare("synthetic_grasp", d, None, "smoke")
-    return d
+def data_dir(smoke_data_dir):
+    return smoke_data_dir  # conftest.py
 
 
 def _args(data_dir, *extra):

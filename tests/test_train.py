@@ -22,12 +22,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    from hmt_jax.data import prepare
-
-    d = tmp_path_factory.mktemp("tfds")
-    prepare("synthetic_grasp", d, None, "smoke")
-    return d
+def data_dir(smoke_data_dir):
+    return smoke_data_dir  # conftest.py
 
 
 def _config(data_dir, **kw):
@@ -82,7 +78,7 @@ def test_train_resume_evaluate_export_predict(data_dir, tmp_path):
     cfg = _config(data_dir, rank="slack")  # a ranking of its own, to follow it everywhere
     workdir = tmp_path / "run"
     report = train_and_evaluate(cfg, workdir)
-    assert report["count"] == 12 and 0.0 <= report["accuracy"] <= 1.0
+    assert report["count"] == 12
     lines = (workdir / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["epoch"] for x in lines] == [1, 2]
     assert all(np.isfinite(json.loads(x)["train_loss"]) for x in lines)
@@ -99,6 +95,8 @@ def test_train_resume_evaluate_export_predict(data_dir, tmp_path):
 
     ev = evaluate(workdir, figures=2, out_dir=tmp_path / "eval")
     assert ev["count"] == 12 and ev["folds"] == 1
+    # evaluate.py re-scores the best checkpoint on the same split: the training's own figure.
+    assert ev["accuracy"] == report["best_val_accuracy"]
     assert ev["latency"]["median_ms"] > 0 and ev["latency"]["device"].startswith("cpu")
     assert len(ev["figures"]) == 2 and all(Path(p).stat().st_size > 1000 for p in ev["figures"])
     saved = json.loads((tmp_path / "eval" / "eval_report.json").read_text())
@@ -126,10 +124,12 @@ def test_train_resume_evaluate_export_predict(data_dir, tmp_path):
     rgb = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
     depth = 0.7 + 0.01 * rng.standard_normal((120, 160)).astype(np.float32)
     g = predictor.predict(rgb=rgb, depth=depth)
-    assert len(g) <= 3
-    if len(g):  # any grasp lies inside the centred 120x120 crop of the 160-wide image
-        assert np.all((g.center[:, 0] >= 0) & (g.center[:, 0] < 120))
-        assert np.all((g.center[:, 1] >= 20) & (g.center[:, 1] < 140))
+    # The export's maps, through the predictor's crop and resize, are the live model's on the
+    # same network input (where the grasps land in the image: test_predict.py).
+    x_net, _ = predictor.preprocess(rgb, depth)
+    live_q = np.asarray(jax.jit(inference_fn(model, 3, rank=mcfg.rank))(x_net)["q"][0])
+    np.testing.assert_allclose(g.maps["q"], live_q, rtol=1e-5, atol=1e-6)
+    assert len(g) <= 3 and g.image_shape == (120, 160)
 
 
 def test_sigkill_mid_epoch_then_resume_equals_uninterrupted(data_dir, tmp_path):
@@ -230,8 +230,10 @@ print("OK")
 """
 
 
-# fused: plain XLA; native: the C++ kernel, which runs per batch shard (custom_partitioning)
-@pytest.mark.parametrize("scan_impl", ["fused", pytest.param("native", marks=needs_cxx)])
+# The C++ kernel runs per batch shard (custom_partitioning); the plain-XLA scans' data
+# parallelism is tests/test_multihost.py's (two processes against one with two devices).
+@needs_cxx
+@pytest.mark.parametrize("scan_impl", ["native"])
 def test_two_devices_equal_one_device(scan_impl):
     env = two_cpu_devices_env()
     proc = subprocess.run(
@@ -318,9 +320,8 @@ def test_real_jacquard_samples_train_evaluate_export_predict(jacquard_samples, t
         str(rgb_path).replace("_RGB.png", "_perfect_depth.tiff"), cv2.IMREAD_UNCHANGED
     )
     g = GraspPredictor.from_export(path).predict(rgb=rgb, depth=depth)
-    assert len(g) <= 1 and g.maps["q"].shape == (64, 64)
-    if len(g):
-        assert np.all((g.center >= 0) & (g.center < 1024))
+    assert len(g) <= 1 and g.maps["q"].shape == (64, 64) and np.isfinite(g.maps["q"]).all()
+    assert g.image_shape == rgb.shape[:2]
 
 
 def test_learning_rate_schedules():
