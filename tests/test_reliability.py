@@ -44,11 +44,14 @@ def data_dir(smoke_data_dir):
     return smoke_data_dir  # conftest.py
 
 
+# GG-CNN2 at 64 px: what these tests check (signals, checkpoints, skipped steps) is the
+# loop's, whatever the network; its step compiles in seconds where the tiny HMT's takes tens.
 def _args(data_dir, *extra):
     return [
-        *("--dataset-config", "smoke", "--data-dir", str(data_dir), "--preset", "tiny"),
+        *("--dataset-config", "smoke", "--data-dir", str(data_dir)),
+        *("--model", "ggcnn2", "--preset", "tiny"),
         *("--epochs", "2", "--batch-size", "4", "--max-steps-per-epoch", "3"),
-        *("--checkpoint-every-steps", "2", "--scan-impl", "fused"),
+        *("--checkpoint-every-steps", "2"),
         *extra,
     ]
 

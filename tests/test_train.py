@@ -276,9 +276,7 @@ class _NaNTask:
 def test_nonfinite_steps_are_skipped_then_stop_the_run(tmp_path):
     from hmt_jax.train_lib import NonFiniteLossError, train_fold
 
-    cfg = Config(
-        preset="tiny", batch_size=4, epochs=3, max_consecutive_nonfinite=2, scan_impl="fused"
-    )
+    cfg = Config(model="ggcnn2", preset="tiny", batch_size=4, epochs=3, max_consecutive_nonfinite=2)
     with pytest.raises(
         NonFiniteLossError, match=r"every training step was non-finite \(steps 1-2\)"
     ):
@@ -341,8 +339,14 @@ def test_positive_loss_run_writes_its_curve_and_a_diagnosis(data_dir, tmp_path):
     from hmt_jax.diagnose import CAUSES, diagnose
     from hmt_jax.train_lib import train_and_evaluate
 
+    # GG-CNN2: the loss terms, the curve and the diagnosis are the loop's, whatever the network.
     cfg = _config(
-        data_dir, loss="positive", zoom=(1.0, 1.0), train_scenes=8, quality_target="opening"
+        data_dir,
+        model="ggcnn2",
+        loss="positive",
+        zoom=(1.0, 1.0),
+        train_scenes=8,
+        quality_target="opening",
     )
     workdir = tmp_path / "run"
     train_and_evaluate(cfg, workdir)
