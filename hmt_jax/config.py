@@ -98,6 +98,11 @@ RANKINGS = ("quality", "slack")
 # to [0, WIDTH_SCALE] first): 150, as the reference's post-processing (its released GR-ConvNets
 # trained with 112). The default of Config.width_scale and of every width_scale argument.
 WIDTH_SCALE = 150.0
+# The rectangle metric (Jiang et al. 2011; GR-ConvNet's evaluation): a grasp is correct when its
+# angle is within ANGLE_THRESHOLD rad of a ground-truth rectangle's and their Jaccard index is
+# above IOU_THRESHOLD. The defaults of Config.iou_threshold and of every threshold argument.
+ANGLE_THRESHOLD = math.pi / 6
+IOU_THRESHOLD = 0.25
 # Config fields passed to HMTConfig unchanged (train.py: --no-cnn, --no-transformer, ...).
 ABLATIONS = ("use_cnn", "use_transformer", "use_mamba", "use_skips")
 
@@ -218,7 +223,7 @@ class Config:
     eval_batch_size: int = 8
     num_grasps: int = 1  # top-k predicted grasps per image (top-1 is the protocol).
     iou_mode: str = "raster"
-    iou_threshold: float = 0.25
+    iou_threshold: float = IOU_THRESHOLD
     # The network's width output is opening / width_scale px (see WIDTH_SCALE).
     width_scale: float = WIDTH_SCALE
     # What orders the top-k grasps: "quality" (the paper protocols', GR-ConvNet's) or "slack"

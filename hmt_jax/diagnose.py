@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 
 from hmt_jax import cli
-from hmt_jax.config import QUALITY_TARGETS, WIDTH_SCALE
+from hmt_jax.config import ANGLE_THRESHOLD, IOU_THRESHOLD, QUALITY_TARGETS, WIDTH_SCALE
 from hmt_jax.files import atomic_write_text
 from hmt_jax.grasp.geometry import angle_difference, grasp_to_points, points_to_grasp
 from hmt_jax.grasp.iou import rect_iou
@@ -87,7 +87,7 @@ def failure_cause(
     gt_points: np.ndarray,
     *,
     on_object: bool | None = None,
-    threshold: float = 0.25,
+    threshold: float = IOU_THRESHOLD,
 ) -> str:
     """The cause of one image's top-1 result, by counterfactual edits of the detection.
 
@@ -138,7 +138,7 @@ def positive_pixel_errors(
     ratio = width[pos] / np.maximum(t_open, 1e-6)
     return {
         "pixels": int(pos.sum()),
-        "angle_within_30deg": float(np.mean(err <= np.pi / 6)),
+        "angle_within_30deg": float(np.mean(err <= ANGLE_THRESHOLD)),
         "angle_error_median_deg": float(np.degrees(np.median(err))),
         "opening_ratio_median": float(np.median(ratio)),
     }
@@ -193,7 +193,7 @@ def diagnose_split(
     name="val",
     target_maps: bool = False,
     rank: str = "quality",
-    iou_threshold: float = 0.25,
+    iou_threshold: float = IOU_THRESHOLD,
     iou_mode: str = "raster",
 ):
     """Scores ``task``'s validation split with ``fwd`` (image batch -> (B, H, W, 4)) and

@@ -18,6 +18,7 @@ from collections.abc import Callable, Iterable
 import jax
 import numpy as np
 
+from hmt_jax.config import IOU_THRESHOLD
 from hmt_jax.grasp.match import match_grasps
 from hmt_jax.grasp.postprocess import (
     WIDTH_SCALE,
@@ -70,7 +71,7 @@ def score_predictions(
     *,
     num_grasps: int = 1,
     iou_mode: str = "raster",
-    iou_threshold: float = 0.25,
+    iou_threshold: float = IOU_THRESHOLD,
     width_scale: float = WIDTH_SCALE,
     rank: str = "quality",
 ):
@@ -100,7 +101,7 @@ def evaluate_batches(
     *,
     num_grasps: int = 1,
     iou_mode: str = "raster",
-    iou_threshold: float = 0.25,
+    iou_threshold: float = IOU_THRESHOLD,
     progress=None,
     width_scale: float = WIDTH_SCALE,
     rank: str = "quality",

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hmt_jax.config import ANGLE_THRESHOLD
+
 
 def grasp_to_points(center, angle, length, width) -> np.ndarray:
     """Corner points of grasps, the reference's ``Grasp.as_gr``.
@@ -110,7 +112,7 @@ def angle_difference(a, b) -> np.ndarray:
     return (np.asarray(a) - np.asarray(b) + np.pi / 2) % np.pi - np.pi / 2
 
 
-def angle_gate(pred_points, gt_points, angle_threshold: float = np.pi / 6) -> np.ndarray:
+def angle_gate(pred_points, gt_points, angle_threshold: float = ANGLE_THRESHOLD) -> np.ndarray:
     """True where the reference's ``GraspRectangle.iou`` does not return 0 for the angle alone.
 
     pred_points, gt_points broadcast as (..., 4, 2) -> (...,) bool.

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from hmt_jax.config import ANGLE_THRESHOLD
 from hmt_jax.grasp.geometry import angle_gate
 from hmt_jax.grasp.raster import (
     _convex_setup,
@@ -28,7 +29,9 @@ from hmt_jax.grasp.raster import (
 MODES = ("raster", "polygon")
 
 
-def rect_iou(pred_points, gt_points, mode: str = "raster", angle_threshold: float = np.pi / 6):
+def rect_iou(
+    pred_points, gt_points, mode: str = "raster", angle_threshold: float = ANGLE_THRESHOLD
+):
     """IoU of rectangle pairs.
 
     Args:
@@ -113,7 +116,7 @@ def _unique_operand(points, needed):
     return {"points": sel, "setup": setup}, area, index
 
 
-def rect_iou_reference(pred_points, gt_points, mode="raster", angle_threshold=np.pi / 6):
+def rect_iou_reference(pred_points, gt_points, mode="raster", angle_threshold=ANGLE_THRESHOLD):
     """Plain per-pair twin of :func:`rect_iou` (the reference's algorithm, one pair at a time)."""
     a = np.asarray(pred_points, dtype=np.float64)
     b = np.asarray(gt_points, dtype=np.float64)

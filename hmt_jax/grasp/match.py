@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from hmt_jax.config import ANGLE_THRESHOLD, IOU_THRESHOLD
 from hmt_jax.grasp.geometry import grasp_to_points
 from hmt_jax.grasp.iou import rect_iou_reference, rect_iou_where
 
@@ -47,7 +48,7 @@ def _masks(det, det_count, gt_points, gt_count):
     return det, gt, det_ok, gt_ok
 
 
-def match_grasps(det, det_count, gt_points, gt_count, *, threshold=0.25, mode="raster"):
+def match_grasps(det, det_count, gt_points, gt_count, *, threshold=IOU_THRESHOLD, mode="raster"):
     """Max IoU of each detection over its image's ground truth, and success per image.
 
     Args:
@@ -69,13 +70,15 @@ def match_grasps(det, det_count, gt_points, gt_count, *, threshold=0.25, mode="r
         return np.zeros((n, k)), np.zeros(n, dtype=bool)
     pts = detection_points(np.where(det_ok[..., None], det, 0.0))  # (N, K, 4, 2)
     valid = det_ok[:, :, None] & gt_ok[:, None, :]  # (N, K, M)
-    iou = rect_iou_where(pts[:, :, None], gt[:, None], mode, np.pi / 6, valid)  # (N, K, M)
+    iou = rect_iou_where(pts[:, :, None], gt[:, None], mode, ANGLE_THRESHOLD, valid)  # (N, K, M)
     max_iou = np.where(valid, iou, 0.0).max(-1)
     success = ((max_iou > threshold) & det_ok).any(-1)
     return max_iou, success
 
 
-def match_grasps_reference(det, det_count, gt_points, gt_count, *, threshold=0.25, mode="raster"):
+def match_grasps_reference(
+    det, det_count, gt_points, gt_count, *, threshold=IOU_THRESHOLD, mode="raster"
+):
     """Plain twin of :func:`match_grasps`: image by image, detection by detection."""
     det, gt, det_ok, gt_ok = _masks(det, det_count, gt_points, gt_count)
     n, k = det.shape[:2]
