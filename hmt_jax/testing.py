@@ -140,3 +140,24 @@ def assert_matches_live(got, live, rel):
         atol = rel * np.abs(live[k]).max()
         np.testing.assert_allclose(g[..., i], lg[..., i], rtol=0, atol=atol)
     np.testing.assert_allclose(got["corners"], live["corners"], rtol=0, atol=rel * 64)
+
+
+BOX_URDF = """<?xml version="1.0"?>
+<robot name="box"><link name="base">
+  <contact><lateral_friction value="0.8"/></contact>
+  <inertial><mass value="0.2"/><inertia ixx="2e-4" ixy="0" ixz="0" iyy="2e-4" iyz="0" izz="2e-4"/>
+  </inertial>
+  <visual><geometry><box size="{0} {1} {2}"/></geometry>
+    <material name="red"><color rgba="0.8 0.2 0.2 1"/></material></visual>
+  <collision><geometry><box size="{0} {1} {2}"/></geometry></collision>
+</link></robot>
+"""
+
+
+def box_object(objects_dir: Path, size: tuple[float, float, float], name: str = "box") -> Path:
+    """Writes ``objects_dir/name/model.urdf``: a box of ``size`` (x, y, z metres), 0.2 kg,
+    friction 0.8, for the simulator's ``--objects-dir``; -> ``objects_dir``."""
+    d = Path(objects_dir) / name
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "model.urdf").write_text(BOX_URDF.format(*size))
+    return Path(objects_dir)

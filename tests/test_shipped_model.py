@@ -8,20 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from hmt_jax.testing import REPO
+from hmt_jax.testing import REPO, box_object
 
 MODEL = REPO / "models" / "hmt_clutter.hmt"
-# A 4 x 6 x 5 cm box of 0.2 kg (the simulator's own objects are meshes of pybullet_data).
-BOX_URDF = """<?xml version="1.0"?>
-<robot name="box"><link name="base">
-  <contact><lateral_friction value="0.8"/></contact>
-  <inertial><mass value="0.2"/><inertia ixx="2e-4" ixy="0" ixz="0" iyy="2e-4" iyz="0" izz="2e-4"/>
-  </inertial>
-  <visual><geometry><box size="0.04 0.06 0.05"/></geometry>
-    <material name="red"><color rgba="0.8 0.2 0.2 1"/></material></visual>
-  <collision><geometry><box size="0.04 0.06 0.05"/></geometry></collision>
-</link></robot>
-"""
 
 
 def test_the_shipped_export_is_small_documented_and_loads():
@@ -53,11 +42,9 @@ def test_the_simulator_grasps_a_box_with_the_shipped_model(tmp_path):
     pytest.importorskip("pybullet", reason="pybullet (the sim extra) is not installed")
     from hmt_jax.sim import runner
 
-    box = tmp_path / "objects" / "box"
-    box.mkdir(parents=True)
-    (box / "model.urdf").write_text(BOX_URDF)
+    objects = box_object(tmp_path / "objects", (0.04, 0.06, 0.05))  # a 4 x 6 x 5 cm box
     out = tmp_path / "run"
-    args = ["--policy", str(MODEL), "--objects-dir", str(box.parent), "--trials", "2"]
+    args = ["--policy", str(MODEL), "--objects-dir", str(objects), "--trials", "2"]
     assert runner.main([*args, "--out", str(out), "--quiet"]) == 0
     res = json.loads((out / "results.json").read_text())
     assert res["config"]["policy_info"]["planner"] == "clearance"

@@ -24,28 +24,14 @@ from hmt_jax.sim.policies import (  # noqa: E402
     make_policy,
     pixel_grasp,
 )
-from hmt_jax.testing import SHARED  # noqa: E402
+from hmt_jax.testing import SHARED, box_object  # noqa: E402
 
 BOX = (0.03, 0.08, 0.05)  # x, y, z sizes, metres: the analytic grasp closes across x
-
-BOX_URDF = """<?xml version="1.0"?>
-<robot name="box"><link name="base">
-  <contact><lateral_friction value="0.8"/></contact>
-  <inertial><mass value="0.2"/><inertia ixx="2e-4" ixy="0" ixz="0" iyy="2e-4" iyz="0" izz="2e-4"/>
-  </inertial>
-  <visual><geometry><box size="{0} {1} {2}"/></geometry>
-    <material name="red"><color rgba="0.8 0.2 0.2 1"/></material></visual>
-  <collision><geometry><box size="{0} {1} {2}"/></geometry></collision>
-</link></robot>
-"""
 
 
 @pytest.fixture()
 def box_dir(tmp_path):
-    d = tmp_path / "objects" / "box"
-    d.mkdir(parents=True)
-    (d / "model.urdf").write_text(BOX_URDF.format(*BOX))
-    return tmp_path / "objects"
+    return box_object(tmp_path / "objects", BOX)
 
 
 def _strip_timing(attempts):
