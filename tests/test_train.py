@@ -96,7 +96,7 @@ def test_train_resume_evaluate_export_predict(data_dir, tmp_path):
     ev = evaluate(workdir, figures=2, out_dir=tmp_path / "eval")
     assert ev["count"] == 12 and ev["folds"] == 1
     # evaluate.py re-scores the best checkpoint on the same split: the training's own figure.
-    assert ev["accuracy"] == report["best_val_accuracy"]
+    assert ev["per_fold"][0]["accuracy"] == report["best_val_accuracy"]
     assert ev["latency"]["median_ms"] > 0 and ev["latency"]["device"].startswith("cpu")
     assert len(ev["figures"]) == 2 and all(Path(p).stat().st_size > 1000 for p in ev["figures"])
     saved = json.loads((tmp_path / "eval" / "eval_report.json").read_text())
