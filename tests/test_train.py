@@ -133,11 +133,15 @@ def test_train_resume_evaluate_export_predict(data_dir, tmp_path):
 
 
 def test_sigkill_mid_epoch_then_resume_equals_uninterrupted(data_dir, tmp_path):
+    # GG-CNN2 (BatchNorm): the resume is the loop's; its step compiles in seconds in each of
+    # the three processes where the tiny HMT's takes tens.
     args = [
         "--dataset-config",
         "smoke",
         "--data-dir",
         str(data_dir),
+        "--model",
+        "ggcnn2",
         "--preset",
         "tiny",
         "--epochs",
@@ -148,8 +152,6 @@ def test_sigkill_mid_epoch_then_resume_equals_uninterrupted(data_dir, tmp_path):
         "3",
         "--checkpoint-every-steps",
         "2",
-        "--scan-impl",
-        "fused",
     ]
     killed = tmp_path / "killed"
     proc = train_with_signal([*args, "--workdir", killed], at=2, how="SIGKILL")
@@ -297,13 +299,13 @@ def test_real_jacquard_samples_train_evaluate_export_predict(jacquard_samples, t
         "jacquard",
         manual_dir=str(jacquard_samples),
         data_dir=str(tmp_path / "tfds"),
+        model="ggcnn2",  # what is tested is the real data's path (the HMT's: the test above)
         preset="tiny",
         epochs=1,
         max_steps_per_epoch=2,
         batch_size=4,
         eval_batch_size=8,
         val_fraction=0.25,
-        scan_impl="fused",
     )
     report = train_and_evaluate(cfg, tmp_path / "run")
     assert report["count"] == 12  # 25% of the 48 real views
