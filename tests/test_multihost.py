@@ -88,8 +88,9 @@ def _wait(*procs, timeout=900, status=0):
                 q.kill()
             raise
         outs.append((p.returncode, out, err))
+    allowed = status if isinstance(status, tuple) else (status,)
     for rc, _out, err in outs:
-        assert rc == status, f"train.py ended {rc}, not {status}:\n{err[-3000:]}"
+        assert rc in allowed, f"train.py ended {rc}, not {status}:\n{err[-3000:]}"
     return outs
 
 
@@ -234,7 +235,11 @@ def test_two_processes_killed_then_resumed_past_a_damaged_checkpoint_equal_unint
     straight, _ = two_process_run
     killed = tmp_path / "killed"
     every = ("--checkpoint-every-steps", "1")
-    outs = _wait(*_two_processes(killed, data_dir, *every, kill_at=5), status=-9)
+    # Each process kills itself once checkpoint 5 is on disk; the one that gets there second
+    # may first be aborted by JAX's coordination service for its dead peer (SIGABRT, -6):
+    # either way no process outlives step 5 and checkpoint 5 is complete (checked below).
+    outs = _wait(*_two_processes(killed, data_dir, *every, kill_at=5), status=(-9, -6))
+    assert -9 in [rc for rc, _, _ in outs]
     assert "resumed" not in outs[0][2]
     ckpts = killed / "checkpoints"
     assert sorted(int(p.name) for p in ckpts.iterdir() if p.name.isdigit())[-1] == 5
