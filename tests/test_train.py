@@ -110,7 +110,8 @@ def test_train_resume_evaluate_export_predict(data_dir, tmp_path):
     call, meta = load_exported(out_path)
     assert meta["image_size"] == 64 and meta["in_channels"] == 4 and meta["rank"] == "slack"
     x = jax.random.normal(jax.random.key(0), (3, 64, 64, 4))
-    live = jax.jit(inference_fn(model, 3, rank=mcfg.rank))(x)
+    live_fn = jax.jit(inference_fn(model, 3, rank=mcfg.rank))
+    live = live_fn(x)
     got = call(np.asarray(x))
     # Same program, same device: the deserialized export computes what the live model does.
     for k in ("q", "angle", "width"):
@@ -127,7 +128,8 @@ def test_train_resume_evaluate_export_predict(data_dir, tmp_path):
     # The export's maps, through the predictor's crop and resize, are the live model's on the
     # same network input (where the grasps land in the image: test_predict.py).
     x_net, _ = predictor.preprocess(rgb, depth)
-    live_q = np.asarray(jax.jit(inference_fn(model, 3, rank=mcfg.rank))(x_net)["q"][0])
+    # The same compiled program as above (batch 3), the predictor's input in every slot.
+    live_q = np.asarray(live_fn(np.repeat(np.asarray(x_net), 3, axis=0))["q"][0])
     np.testing.assert_allclose(g.maps["q"], live_q, rtol=1e-5, atol=1e-6)
     assert len(g) <= 3 and g.image_shape == (120, 160)
 
