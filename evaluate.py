@@ -7,9 +7,9 @@
 
 Prints accuracy per fold and overall with counts, the median forward latency per image on
 the device used, and writes ``eval_report.json`` and N PNG figures (grasps on the RGB image
-beside the quality, angle and width maps). The logic is ``hmt_jax.evaluate_lib.evaluate``;
+beside the quality, angle and width maps). The logic is ``hmt_jax.evaluate.trained.evaluate``;
 a pretrained weights file (``--weights``, e.g. the authors' GR-ConvNet) is scored by
-``hmt_jax.evaluate_weights.evaluate_weights``, with ``per_image`` results in the report.
+``hmt_jax.evaluate.pretrained.evaluate_weights``, with ``per_image`` results in the report.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--workdir", help="a run folder written by train.py")
     src.add_argument("--checkpoint", help="one checkpoint folder (e.g. RUN/best)")
-    src.add_argument("--weights", help="a pretrained weights file (.npz, hmt_jax.weights)")
+    src.add_argument("--weights", help="a pretrained weights file (.npz, hmt_jax.models.weights)")
     p.add_argument("--dataset", choices=tuple(DATASET_DEFAULTS), help="evaluate on another dataset")
     p.add_argument("--figures", type=int, default=0, help="write N PNG figures")
     p.add_argument("--out", help="output folder (default: <workdir>/eval)")
@@ -65,7 +65,7 @@ def main(argv=None) -> int:
     if args.weights is None and (args.model or args.protocol != "default" or args.subset != "val"):
         p.error("--model, --protocol and --subset apply to --weights")
 
-    from hmt_jax.evaluate_lib import evaluate
+    from hmt_jax.evaluate.trained import evaluate
 
     overrides = {"dataset": args.dataset, **{f: getattr(args, f) for f in EVAL_FLAGS}}
     if args.weights:
@@ -95,8 +95,8 @@ def main(argv=None) -> int:
 
 def _evaluate_weights(p, args, overrides) -> dict:
     from hmt_jax.data.raw import DataFileError
-    from hmt_jax.evaluate_weights import EvaluateWeightsError, evaluate_weights
-    from hmt_jax.weights import WeightsFileError
+    from hmt_jax.evaluate.pretrained import EvaluateWeightsError, evaluate_weights
+    from hmt_jax.models.weights import WeightsFileError
 
     if not args.out:
         p.error("--weights needs --out (there is no run folder to write into)")

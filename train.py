@@ -9,7 +9,7 @@
 The per-dataset defaults are the paper's (``hmt_jax.config.DATASET_DEFAULTS``); every flag
 overrides them. Rerunning the same command resumes from the latest checkpoint in --workdir
 (with other settings it is refused unless --allow-changed-config); Ctrl-C stops after the
-current step with a checkpoint. The logic lives in ``hmt_jax.train_lib.train_and_evaluate``.
+current step with a checkpoint. The logic lives in ``hmt_jax.train.trainer.train_and_evaluate``.
 """
 
 from __future__ import annotations
@@ -67,9 +67,9 @@ def parse_command(argv=None) -> tuple[Config, str, dict]:
 
 
 def main(argv=None, *, on_step=None) -> int:
-    """``on_step``: called after each training step (``train_lib.train_fold``)."""
+    """``on_step``: called after each training step (``trainer.train_fold``)."""
     config, workdir, options = parse_command(argv)
-    from hmt_jax.train_lib import train_and_evaluate
+    from hmt_jax.train.trainer import train_and_evaluate
 
     report = train_and_evaluate(config, workdir, on_step=on_step, **options)
     acc = report.get("accuracy_mean", report.get("accuracy"))

@@ -4,7 +4,7 @@
     python benchmarks/eval_bench.py --quick      # 200 cases, for a smoke test
     python benchmarks/eval_bench.py --modes      # raster vs polygon IoU on the fixtures only
     python benchmarks/eval_bench.py --pipeline   # only the 885-image pipeline
-    python benchmarks/eval_bench.py --agreement  # in-graph (grasp_jax) peaks vs the evaluator's
+    python benchmarks/eval_bench.py --agreement  # in-graph (decode_jax) peaks vs the evaluator's
 
 Cases are Cornell-like at the 224 px evaluation frame: an object with 5-13 (mean 9) ground-
 truth rectangles with integer corners (Cornell's are rounded), and one top-1 detection
@@ -23,7 +23,7 @@ gaussian grasp blobs of 5-25 px on a 0.03-noise background, as a trained network
 batches of 32 as an evaluation loop gets them), three ways that must agree bit for bit
 (checked before timing): the reference's algorithm (``post_process`` + ``detect_grasps``:
 three scipy gaussians and a 41 x 41 maximum filter per map), ``grasp.fast.detect_grasps_raw``
-(scipy's q, numpy), and ``grasp_jax.detect_grasps_exact`` (float32 XLA q, certified). Wall
+(scipy's q, numpy), and ``decode_jax.detect_grasps_exact`` (float32 XLA q, certified). Wall
 and CPU (process) seconds are both printed: the machine is shared, and CPU time is what a
 quiet machine would take. ``--noise`` uses white-noise maps (an untrained network) instead.
 """
@@ -37,10 +37,10 @@ import numpy as np
 from skimage.draw import polygon
 from tqdm import tqdm
 
+from hmt_jax.grasp.decode_reference import detect_grasps, post_process
 from hmt_jax.grasp.geometry import grasp_to_points, rect_angle
 from hmt_jax.grasp.iou import rect_iou
 from hmt_jax.grasp.match import detection_points, match_grasps
-from hmt_jax.grasp.postprocess import detect_grasps, post_process
 from hmt_jax.tools.bench import time_calls
 from hmt_jax.tools.machine import cpu_model
 
@@ -203,8 +203,8 @@ def _batches(n):
 
 def pipeline(args):
     """Raw maps -> detections -> success for a Cornell-sized evaluation, three ways."""
-    from hmt_jax import grasp_jax
-    from hmt_jax.grasp.fast import detect_grasps_raw
+    from hmt_jax.grasp import decode_jax
+    from hmt_jax.grasp.decode_fast import detect_grasps_raw
 
     n = args.images
     raw = make_maps(n, args.seed + 2, noise=args.noise)
@@ -212,7 +212,7 @@ def pipeline(args):
     ways = {
         "reference (post_process + detect_grasps)": lambda r: detect_grasps(*post_process(r), 1),
         "grasp.fast.detect_grasps_raw (numpy)": lambda r: detect_grasps_raw(r, 1),
-        "grasp_jax.detect_grasps_exact (XLA q)": lambda r: grasp_jax.detect_grasps_exact(r, 1),
+        "decode_jax.detect_grasps_exact (XLA q)": lambda r: decode_jax.detect_grasps_exact(r, 1),
     }
 
     def run(detect):
@@ -244,13 +244,13 @@ def pipeline(args):
 
 
 def _recomputed(raw, k):
-    """Why grasp_jax.detect_grasps_exact recomputed maps densely: counts over all batches."""
-    from hmt_jax import grasp_jax
+    """Why decode_jax.detect_grasps_exact recomputed maps densely: counts over all batches."""
+    from hmt_jax.grasp import decode_jax
 
     why = {"close": 0, "crowded": 0, "nonfinite": 0}
     for sl in _batches(len(raw)):
         st = {}
-        grasp_jax.detect_grasps_exact(raw[sl], k, stats=st)
+        decode_jax.detect_grasps_exact(raw[sl], k, stats=st)
         for key in why:
             why[key] += st[key]
     return why
@@ -266,12 +266,12 @@ def agreement(args):
     """How often the in-graph float32 path (exports) picks other peaks than the evaluator."""
     import jax
 
-    from hmt_jax import grasp_jax
+    from hmt_jax.grasp import decode_jax
 
     @jax.jit
     def in_graph(pred):
-        q, a, w = grasp_jax.post_process(pred)
-        return grasp_jax.detect_grasps(q, a, w, 1), grasp_jax.detect_grasps(q, a, w, 5)
+        q, a, w = decode_jax.post_process(pred)
+        return decode_jax.detect_grasps(q, a, w, 1), decode_jax.detect_grasps(q, a, w, 5)
 
     raw = make_maps(args.images, args.seed + 2, noise=args.noise)
     diff1 = diff5 = 0
@@ -282,7 +282,7 @@ def agreement(args):
         diff1 += _moved(g1, r1)
         diff5 += _moved(g5, r5)
     print(
-        f"in-graph grasp_jax vs numpy evaluator on {len(raw)} maps: top-1 positions differ in "
+        f"in-graph decode_jax vs numpy evaluator on {len(raw)} maps: top-1 positions differ in "
         f"{diff1}, top-5 in {diff5}; maps the float32 bound cannot decide (top-5; 'close': a "
         f"comparison within the bound, 'crowded': > 32 possible maxima): {_recomputed(raw, 5)}"
     )

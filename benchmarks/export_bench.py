@@ -3,7 +3,7 @@
     python benchmarks/export_bench.py --preset paper --scan-impl fused native
 
 Exports a randomly initialised model of ``--preset`` once per ``--scan-impl``
-(``hmt_jax.export.export_model``, platforms cpu), loads each artifact as a robot would
+(``hmt_jax.deploy.export.export_model``, platforms cpu), loads each artifact as a robot would
 (``load_exported``), checks the maps agree with the first one's, and times batch-1 calls,
 alternating the artifacts call by call (median of ``--repeats`` after ``--warmup``), so a
 shared machine's drift falls on all of them alike. Prints a table and, with ``--json``,
@@ -24,10 +24,10 @@ import numpy as np
 from flax import nnx
 
 from hmt_jax.config import Config
-from hmt_jax.export import export_model, load_exported
+from hmt_jax.deploy.export import export_model, load_exported
 from hmt_jax.tools.bench import time_interleaved
 from hmt_jax.tools.machine import cpu_model
-from hmt_jax.train_lib import build_model
+from hmt_jax.train.trainer import build_model
 
 
 def main(argv=None) -> int:

@@ -2,8 +2,8 @@
 
     python benchmarks/onnx_bench.py --preset tiny small --scan-impl reference fused
 
-Each run exports a randomly initialised model of the preset both ways (``hmt_jax.export`` and
-``hmt_jax.export_onnx``), checks the maps agree, and prints one JSON line: median latency of
+Each run exports a randomly initialised model of the preset both ways (``hmt_jax.deploy.export`` and
+``hmt_jax.deploy.export_onnx``), checks the maps agree, and prints one JSON line: median latency of
 ``--repeats`` calls after warm-up for each runtime, their ratio, the conversion time, the maps'
 largest relative difference and whether the grasps are equal. Figures: docs/deploy.md.
 Needs the onnx extra and jax2onnx (``pip install --no-deps jax2onnx==0.17.1``).
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hmt_jax.export_onnx import DEFAULT_SCAN_IMPL, ONNX_SCAN_IMPLS, export_onnx, load_onnx
+from hmt_jax.deploy.export_onnx import DEFAULT_SCAN_IMPL, ONNX_SCAN_IMPLS, export_onnx, load_onnx
 
 
 def benchmark(
@@ -37,10 +37,10 @@ def benchmark(
     from flax import nnx
 
     from hmt_jax.config import Config
-    from hmt_jax.export import export_model, load_exported
+    from hmt_jax.deploy.export import export_model, load_exported
     from hmt_jax.tools.bench import time_calls
     from hmt_jax.tools.machine import cpu_model
-    from hmt_jax.train_lib import build_model
+    from hmt_jax.train.trainer import build_model
 
     config = Config(preset=preset)
     model = build_model(config, rngs=nnx.Rngs(0))

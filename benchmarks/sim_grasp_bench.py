@@ -116,7 +116,7 @@ def quality(args) -> dict:
     import pybullet as p
 
     from hmt_jax.data import build_summary, prepare
-    from hmt_jax.predict import RobotGrasp
+    from hmt_jax.deploy.predictor import RobotGrasp
 
     builder = prepare(
         "sim_grasp", args.data_dir, manual_dir=args.objects_dir, config=args.config,

@@ -11,7 +11,7 @@ zoom U[0.5, 1]); a lever's name says what it changes. Runs are ``train_and_evalu
 ``<workdir>/<lever>-s<seed>``; a run whose ``report.json`` exists is reused, an interrupted
 one resumes. The table (``<workdir>/levers.md`` and ``.json``) gives, per lever and seed, the
 last and best validation accuracy, the train accuracy of the last checkpoint on 200 training
-scenes where measured (``python -m hmt_jax.diagnose``), and the wall time of the run (this
+scenes where measured (``python -m hmt_jax.evaluate.diagnose``), and the wall time of the run (this
 process's, dataset build excluded; compare times within one quiet machine only).
 """
 
@@ -110,7 +110,7 @@ def check_reusable(run_dir: Path, config: Config) -> None:
 
 
 def run(name: str, seed: int, workdir: Path) -> dict:
-    from hmt_jax.train_lib import train_and_evaluate
+    from hmt_jax.train.trainer import train_and_evaluate
 
     run_dir = workdir / f"{name}-s{seed}"
     done = run_dir / "report.json"

@@ -17,10 +17,10 @@ __version__ = "0.1.0"
 # The deployment entries, imported on first use so that `import hmt_jax` stays cheap:
 #   from hmt_jax import GraspPredictor, CameraModel, GraspPlanner
 _LAZY = {
-    "GraspPredictor": "hmt_jax.predict",
-    "CameraModel": "hmt_jax.predict",
-    "GraspPlanner": "hmt_jax.planning",
-    "HandGeometry": "hmt_jax.planning",
+    "GraspPredictor": "hmt_jax.deploy.predictor",
+    "CameraModel": "hmt_jax.deploy.predictor",
+    "GraspPlanner": "hmt_jax.deploy.planning",
+    "HandGeometry": "hmt_jax.deploy.planning",
 }
 
 

@@ -14,7 +14,7 @@ or a paper protocol, e.g. Cornell 5-fold image-wise cross-validation::
 In code::
 
     from hmt_jax.config import Config
-    from hmt_jax.train_lib import train_and_evaluate
+    from hmt_jax.train.trainer import train_and_evaluate
     cfg = Config.for_dataset("jacquard", manual_dir="...", preset="paper")
     report = train_and_evaluate(cfg, "runs/jacquard")
 
@@ -91,7 +91,7 @@ LOSS_WEIGHTINGS = ("mean", "positive")
 # reference's) or "opening" (ours: 1 - opening / width_scale, falling to 0 at the gripper's
 # maximum).
 QUALITY_TARGETS = ("binary", "opening")
-# What orders the detector's grasps (hmt_jax.grasp.postprocess.rerank): "quality" (the
+# What orders the detector's grasps (hmt_jax.grasp.decode_reference.rerank): "quality" (the
 # reference's) or "slack" (ours: the best quality peaks by quality x (1 - opening / scale)).
 RANKINGS = ("quality", "slack")
 # The network's width output is the gripper opening / WIDTH_SCALE px (targets clip the opening
@@ -188,7 +188,7 @@ FIELD_HELP = {
     "checkpoint_every_steps": "also checkpoint every N steps (0: at each epoch's end only)",
     "iou_mode": "rectangle IoU: raster (the reference's) or polygon (exact)",
     "num_grasps": "top-k grasps per image (default 1: the protocol's top-1)",
-    "init_weights": "grconvnet: start from a weights file (.npz, hmt_jax.weights)",
+    "init_weights": "grconvnet: start from a weights file (.npz, hmt_jax.models.weights)",
     "channel_size": "grconvnet width (default 32 or the file's)",
     "dropout": "grconvnet head dropout (default 0.1 or the file's)",
     "width_scale": "width targets clip(opening, 0, s) / s and predictions x s (default 150; "
@@ -276,7 +276,7 @@ class Config:
     d_state: int | None = None
     ssm_expand: int | None = None
     # GR-ConvNet (--model grconvnet only): width and head dropout (None: 32 and 0.1), and a
-    # weights file (hmt_jax.weights) to start training from; train_and_evaluate fills the
+    # weights file (hmt_jax.models.weights) to start training from; train_and_evaluate fills the
     # first two from the file.
     channel_size: int | None = None
     dropout: float | None = None
@@ -308,7 +308,7 @@ class Config:
     width_scale: float = WIDTH_SCALE
     # What orders the top-k grasps: "quality" (the paper protocols', GR-ConvNet's) or "slack"
     # (ours, the embedded default's: the best quality peaks reordered by quality x (1 -
-    # opening / width_scale); hmt_jax.grasp.postprocess). Validation, evaluate.py, the exports
+    # opening / width_scale); hmt_jax.grasp.decode_reference). Validation, evaluate.py, the exports
     # and the predictor all rank alike.
     rank: str = "quality"
     # Checkpoints.

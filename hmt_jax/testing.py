@@ -105,7 +105,7 @@ def tiny_export_model():
     from flax import nnx
 
     from hmt_jax.config import Config
-    from hmt_jax.train_lib import build_model
+    from hmt_jax.train.trainer import build_model
 
     config = Config(preset="tiny")
     model = build_model(config, rngs=nnx.Rngs(0))

@@ -62,12 +62,11 @@ def test_other_modules_use_the_config_lists():
 
 
 def test_the_width_scale_is_defined_once():
-    from hmt_jax import grasp_jax
     from hmt_jax.data import pipeline, synthetic
-    from hmt_jax.grasp import postprocess, targets
+    from hmt_jax.grasp import decode_jax, decode_reference, targets
 
     assert Config().width_scale == WIDTH_SCALE == 150.0
-    for module in (grasp_jax, postprocess, targets):
+    for module in (decode_jax, decode_reference, targets):
         assert module.WIDTH_SCALE is WIDTH_SCALE
     assert synthetic.MAX_OPENING_PX == WIDTH_SCALE
     assert pipeline.GraspTask.width_scale == WIDTH_SCALE
@@ -85,12 +84,12 @@ def _flag_actions(parser, dests):
 
 def _command_lines():
     import evaluate
-    from hmt_jax import experiments
+    from hmt_jax.experiments import paper
 
     return {
         "train.py": (train.build_parser(), train.TRAIN_FLAGS),
         "evaluate.py": (evaluate.build_parser(), evaluate.EVAL_FLAGS),
-        "experiments": (experiments.build_parser(), experiments.EXPERIMENT_FLAGS),
+        "experiments": (paper.build_parser(), paper.EXPERIMENT_FLAGS),
     }
 
 
@@ -123,9 +122,9 @@ def test_every_config_flag_of_a_command_line_comes_from_the_config(command):
 def test_experiments_takes_the_flags_it_had_drifted_from():
     """--d-state, --ssm-expand, --iou-mode and --width-scale reach every run's Config, and
     --scan-impl is checked against the implementations like train.py's."""
-    from hmt_jax import experiments
+    from hmt_jax.experiments import paper
 
-    plan, _, _ = experiments.parse_args(
+    plan, _, _ = paper.parse_args(
         ["components", "--d-state", "4", "--ssm-expand", "1", "--iou-mode", "polygon",
          "--width-scale", "112", "--dry-run"]
     )  # fmt: skip
@@ -133,7 +132,7 @@ def test_experiments_takes_the_flags_it_had_drifted_from():
         c = run.config
         assert (c.d_state, c.ssm_expand, c.iou_mode, c.width_scale) == (4, 1, "polygon", 112.0)
     with pytest.raises(SystemExit) as e:
-        experiments.parse_args(["components", "--scan-impl", "nonsense"])
+        paper.parse_args(["components", "--scan-impl", "nonsense"])
     assert e.value.code == 2
 
 

@@ -15,8 +15,8 @@ torch = pytest.importorskip("torch", reason="torch not installed (pip install to
 
 from flax import nnx  # noqa: E402
 
+from hmt_jax.models.weights import grconvnet_from_weights, read_weights  # noqa: E402
 from hmt_jax.tools import convert_torch  # noqa: E402
-from hmt_jax.weights import grconvnet_from_weights, read_weights  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 

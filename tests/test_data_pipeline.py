@@ -236,7 +236,7 @@ def test_quality_target_reaches_the_train_targets(data_dir):
 def test_diagnosis_scores_the_target_maps_as_a_perfect_network_would(data_dir):
     # A "network" that outputs each scene's own target maps: its accuracy must equal the
     # diagnosis' score of those maps, for each quality drawing.
-    from hmt_jax.diagnose import diagnose_split
+    from hmt_jax.evaluate.diagnose import diagnose_split
     from hmt_jax.grasp.targets import training_targets
 
     for quality in ("binary", "opening"):
@@ -264,7 +264,7 @@ def test_diagnosis_scores_with_the_runs_own_iou_threshold(data_dir):
     """The same perfect maps judged with a stricter threshold succeed less often, and the
     failure causes use that threshold too (a run with --iou-threshold 0.6 is diagnosed by
     its own metric, not the default 0.25)."""
-    from hmt_jax.diagnose import diagnose_split
+    from hmt_jax.evaluate.diagnose import diagnose_split
     from hmt_jax.grasp.targets import training_targets
 
     task = _task(data_dir)

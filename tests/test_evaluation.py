@@ -1,4 +1,4 @@
-"""hmt_jax.evaluation.evaluate_batches: what it scores and how it times."""
+"""hmt_jax.grasp.metric.evaluate_batches: what it scores and how it times."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import types
 import numpy as np
 import pytest
 
-from hmt_jax import evaluation
+from hmt_jax.grasp import metric
 
 
 def _batches(n_batches, size, valid):
@@ -26,26 +26,26 @@ def _batches(n_batches, size, valid):
 def test_latency_is_per_real_image_not_per_padded_row(monkeypatch):
     # A forward pass of a padded batch of 8 rows, 2 of them real, takes 80 ms on a fake clock.
     now = [0.0]
-    monkeypatch.setattr(evaluation, "time", types.SimpleNamespace(perf_counter=lambda: now[0]))
+    monkeypatch.setattr(metric, "time", types.SimpleNamespace(perf_counter=lambda: now[0]))
 
     def predict(image):
         now[0] += 0.080
         return np.zeros((*image.shape[:3], 4), np.float32)
 
-    result = evaluation.evaluate_batches(predict, _batches(3, size=8, valid=2))
+    result = metric.evaluate_batches(predict, _batches(3, size=8, valid=2))
     assert result.count == 6
     assert np.isclose(result.latency_ms, 40.0)  # 80 ms / 2 images (not / 8 rows: 10 ms)
 
 
 def test_unpadded_batches_time_every_row(monkeypatch):
     now = [0.0]
-    monkeypatch.setattr(evaluation, "time", types.SimpleNamespace(perf_counter=lambda: now[0]))
+    monkeypatch.setattr(metric, "time", types.SimpleNamespace(perf_counter=lambda: now[0]))
 
     def predict(image):
         now[0] += 0.040
         return np.zeros((*image.shape[:3], 4), np.float32)
 
-    result = evaluation.evaluate_batches(predict, _batches(2, size=4, valid=4))
+    result = metric.evaluate_batches(predict, _batches(2, size=4, valid=4))
     assert result.count == 8 and np.isclose(result.latency_ms, 10.0)
 
 
@@ -64,18 +64,18 @@ def _two_grasp_scene():
 
 
 def test_slack_ranking_prefers_the_narrower_of_two_likely_grasps():
-    from hmt_jax.grasp.postprocess import rerank
+    from hmt_jax.grasp.decode_reference import rerank
 
     pred, gt, count = _two_grasp_scene()
-    _, _, quality = evaluation.score_predictions(pred, gt, count)
-    _, _, slack = evaluation.score_predictions(pred, gt, count, rank="slack")
+    _, _, quality = metric.score_predictions(pred, gt, count)
+    _, _, slack = metric.score_predictions(pred, gt, count, rank="slack")
     # (a peak anywhere on the plateau of its square: smoothing leaves its centre flat)
     assert ((quality[0, 0, :2] >= 20) & (quality[0, 0, :2] < 40)).all()  # 0.9 beats 0.8 ...
     assert ((slack[0, 0, :2] >= 56) & (slack[0, 0, :2] < 76)).all()  # 0.8 x 0.87 > 0.9 x 0.6
     np.testing.assert_allclose(slack[0, 0, 3], 20.0, rtol=1e-5)  # its opening, unchanged
     # Top-2: the same two grasps, each on its own quality peak, in the other order.
-    _, _, q2 = evaluation.score_predictions(pred, gt, count, num_grasps=2)
-    _, _, s2 = evaluation.score_predictions(pred, gt, count, num_grasps=2, rank="slack")
+    _, _, q2 = metric.score_predictions(pred, gt, count, num_grasps=2)
+    _, _, s2 = metric.score_predictions(pred, gt, count, num_grasps=2, rank="slack")
     np.testing.assert_array_equal(s2[0], q2[0, ::-1])
     # rerank: quality x (1 - clip(opening / scale)); NaN rows (no peak) last; ties stable.
     g = np.full((1, 4, 5), np.nan, np.float32)
@@ -92,8 +92,8 @@ def test_ranking_is_the_same_in_jax_and_in_the_exported_inference():
     import jax.numpy as jnp
     from flax import nnx
 
-    from hmt_jax.grasp.postprocess import rerank
-    from hmt_jax.inference import inference_fn
+    from hmt_jax.deploy.inference import inference_fn
+    from hmt_jax.grasp.decode_reference import rerank
 
     pred, gt, count = _two_grasp_scene()
     g = np.full((1, 3, 5), np.nan, np.float32)
@@ -114,7 +114,7 @@ def test_ranking_is_the_same_in_jax_and_in_the_exported_inference():
     image = np.zeros((1, 96, 96, 4), np.float32)
     for rank in ("quality", "slack"):
         got = jax.jit(inference_fn(Fixed(pred), 1, rank=rank))(image)["grasps"]
-        _, _, want = evaluation.score_predictions(pred, gt, count, rank=rank)
+        _, _, want = metric.score_predictions(pred, gt, count, rank=rank)
         np.testing.assert_allclose(np.asarray(got)[0, 0, :2], want[0, 0, :2], atol=1e-4)
     with pytest.raises(ValueError, match="rank 'width'"):
         inference_fn(Fixed(pred), 1, rank="width")
@@ -125,7 +125,7 @@ def test_ranking_is_the_same_in_jax_and_in_the_exported_inference():
 def test_peak_quality_reads_each_grasps_centre_in_numpy_and_jax():
     import jax.numpy as jnp
 
-    from hmt_jax.grasp.postprocess import peak_quality
+    from hmt_jax.grasp.decode_reference import peak_quality
 
     q = np.arange(2 * 6 * 7, dtype=np.float32).reshape(2, 6, 7)
     g = np.full((2, 2, 5), np.nan, np.float32)

@@ -7,10 +7,10 @@ import json
 import pytest
 from flax import nnx
 
-from hmt_jax import experiments as ex
 from hmt_jax.config import Config
+from hmt_jax.experiments import paper as ex
 from hmt_jax.models.grconvnet import num_params
-from hmt_jax.train_lib import build_model
+from hmt_jax.train.trainer import build_model
 
 
 def _base(**kw):
@@ -106,7 +106,7 @@ def test_ablation_switches_reach_the_model():
 
 
 def test_ssm_sizes_reach_the_model_and_the_checkpoint_restore():
-    from hmt_jax.checkpoints import NETWORK_FIELDS
+    from hmt_jax.train.checkpoints import NETWORK_FIELDS
 
     full = build_model(_base(), rngs=nnx.Rngs(0))
     model = build_model(_base(d_state=2, ssm_expand=1), rngs=nnx.Rngs(0))
@@ -256,7 +256,7 @@ def test_finished_runs_are_reused_and_conflicts_stop_early(tmp_path):
 
 
 def test_nonfinite_run_is_reported_and_others_continue(tmp_path):
-    from hmt_jax.train_lib import NonFiniteLossError
+    from hmt_jax.train.trainer import NonFiniteLossError
 
     plan = ex.make_plan("baselines", _base())
 

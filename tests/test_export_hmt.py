@@ -12,7 +12,7 @@ import jax
 import numpy as np
 import pytest
 
-from hmt_jax import export
+from hmt_jax.deploy import export
 from hmt_jax.ops import scan_native
 from hmt_jax.testing import (
     assert_matches_live,
@@ -32,7 +32,7 @@ REL = 1e-5
 def _export_cli(tmp_path, model, config, *extra):
     out = tmp_path / "model.hmt"
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr("hmt_jax.checkpoints.load_model", lambda path: (model, config))
+        mp.setattr("hmt_jax.train.checkpoints.load_model", lambda path: (model, config))
         rc = export.main(["--checkpoint", "x", "--out", str(out), "--num-grasps", str(K), *extra])
     assert rc == 0
     return out
@@ -94,7 +94,7 @@ def test_native_export_runs_in_a_fresh_process_like_the_live_model(model, tmp_pa
     np.save(tmp_path / "x.npy", x)
     script = f"""
 import numpy as np
-from hmt_jax.export import load_exported
+from hmt_jax.deploy.export import load_exported
 call, meta = load_exported({str(path)!r})
 np.savez({str(tmp_path / "out.npz")!r}, **call(np.load({str(tmp_path / "x.npy")!r})))
 """
@@ -153,7 +153,7 @@ import sys
 sys.path.insert(0, {str(Path(__file__).parent)!r})
 import jax
 from hmt_jax.testing import tiny_export_model
-from hmt_jax import export
+from hmt_jax.deploy import export
 assert jax.device_count() == 2
 export.export_model(*tiny_export_model(), {str(tmp_path / "two.hmt")!r}, 3, ("cpu",), "native")
 """
@@ -226,7 +226,7 @@ def test_meaningless_num_grasps_and_platforms_are_refused_before_loading(model, 
         (["--batch", "0", "--out", str(tmp_path / "m.onnx")], "--batch 0: must be >= 1"),
     ):
         with pytest.MonkeyPatch.context() as mp:
-            mp.setattr("hmt_jax.checkpoints.load_model", never)
+            mp.setattr("hmt_jax.train.checkpoints.load_model", never)
             argv = ["--checkpoint", "x", "--out", str(out), *extra]
             assert cli.run(export.main, argv, prog="export") == 2
         err = capsys.readouterr().err

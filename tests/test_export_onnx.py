@@ -14,8 +14,11 @@ from hmt_jax.testing import assert_matches_live, peak_images, tiny_export_model
 pytest.importorskip("jax2onnx", reason="ONNX export needs jax2onnx (the test extra)")
 pytest.importorskip("onnxruntime", reason="ONNX export needs onnxruntime (the test extra)")
 
-from hmt_jax import export, export_onnx  # noqa: E402
-from hmt_jax.predict import GraspPredictor  # noqa: E402
+from hmt_jax.deploy import (
+    export,
+    export_onnx,  # noqa: E402
+)
+from hmt_jax.deploy.predictor import GraspPredictor  # noqa: E402
 
 K = 3
 # Float32 parity: onnxruntime and XLA sum the convolutions, matmuls and smoothing taps in
@@ -30,7 +33,7 @@ def exported(tmp_path_factory):
     model, config = tiny_export_model()
     out = tmp_path_factory.mktemp("onnx") / "model.onnx"
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr("hmt_jax.checkpoints.load_model", lambda path: (model, config))
+        mp.setattr("hmt_jax.train.checkpoints.load_model", lambda path: (model, config))
         rc = export.main(["--checkpoint", "unused", "--out", str(out), "--num-grasps", str(K)])
     assert rc == 0
     return model, config, out
@@ -74,7 +77,7 @@ def test_predictor_from_onnx_needs_no_jax(exported, tmp_path):
 import sys
 sys.modules["jax"] = None
 import numpy as np
-from hmt_jax.predict import GraspPredictor
+from hmt_jax.deploy.predictor import GraspPredictor
 g = GraspPredictor.from_onnx({str(path)!r}).predict(
     rgb=np.load({str(tmp_path / "rgb.npy")!r}), depth=np.load({str(tmp_path / "depth.npy")!r}))
 np.save({str(tmp_path / "center.npy")!r}, g.center)

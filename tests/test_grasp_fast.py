@@ -1,4 +1,4 @@
-"""hmt_jax.grasp.fast (the fast evaluator) is bit-identical to post_process + detect_grasps."""
+"""grasp.decode_fast (the fast evaluator) is bit-identical to post_process + detect_grasps."""
 
 from __future__ import annotations
 
@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from hmt_jax import grasp_jax
-from hmt_jax.grasp import fast
-from hmt_jax.grasp import postprocess as pp
+from hmt_jax.grasp import decode_fast, decode_jax
+from hmt_jax.grasp import decode_reference as pp
 from hmt_jax.testing import FIXTURES
 
 
@@ -41,27 +40,29 @@ def test_smooth_patches_bit_identical_to_the_map(sigma, radius):
     full = ndimage.gaussian_filter(x, (0, sigma, sigma), mode="nearest", truncate=4.0)
     img, r, c = np.meshgrid(np.arange(3), np.arange(40), np.arange(33), indexing="ij")
     img, r, c = img.ravel(), r.ravel(), c.ravel()  # every pixel: edges and corners included
-    patches = fast.gather_patches(x, img, r, c, radius)
-    got = fast.smooth_patches(patches, sigma)
+    patches = decode_fast.gather_patches(x, img, r, c, radius)
+    got = decode_fast.smooth_patches(patches, sigma)
     np.testing.assert_array_equal(got, full[img, r, c])
     pick = rng.choice(len(img), 50, replace=False)
-    np.testing.assert_array_equal(fast.smooth_patches_reference(patches[pick], sigma), got[pick])
+    np.testing.assert_array_equal(
+        decode_fast.smooth_patches_reference(patches[pick], sigma), got[pick]
+    )
     with pytest.raises(ValueError, match="patch must be"):
-        fast.smooth_patches(patches[:, 1:], sigma)
+        decode_fast.smooth_patches(patches[:, 1:], sigma)
 
 
 @pytest.mark.parametrize("path", ["numpy", "jax"])
 def test_fixture_bit_identical(fixture, path):
-    approx = None if path == "numpy" else grasp_jax._approx_quality
+    approx = None if path == "numpy" else decode_jax._approx_quality
     raw = fixture["raw"]
     for k in (1, 5):
         stats = {}
-        got = fast.detect_grasps_raw(raw, k, approx=approx, stats=stats)
+        got = decode_fast.detect_grasps_raw(raw, k, approx=approx, stats=stats)
         # Every column, NaN rows included: positions, angle, length and jaw are the same bits.
         np.testing.assert_array_equal(got, _slow(raw, k))
         np.testing.assert_array_equal(got[..., :2], fixture[f"peaks_{k}"][..., :2])
         assert stats["images"] == 24 and stats["recomputed"] == 0  # all decided by the bound
-    np.testing.assert_array_equal(grasp_jax.detect_grasps_exact(raw, 5), got)
+    np.testing.assert_array_equal(decode_jax.detect_grasps_exact(raw, 5), got)
 
 
 def _hard_raw(rng, n=10, size=72):
@@ -85,10 +86,10 @@ def _hard_raw(rng, n=10, size=72):
 @pytest.mark.parametrize("path", ["numpy", "jax"])
 @pytest.mark.parametrize("k", [1, 3])
 def test_hard_maps_bit_identical(path, k):
-    approx = None if path == "numpy" else grasp_jax._approx_quality
+    approx = None if path == "numpy" else decode_jax._approx_quality
     raw = _hard_raw(np.random.default_rng(k))
     stats = {}
-    got = fast.detect_grasps_raw(raw, k, approx=approx, stats=stats)
+    got = decode_fast.detect_grasps_raw(raw, k, approx=approx, stats=stats)
     np.testing.assert_array_equal(got, _slow(raw, k))
     # The NaN map, the plateau and constant maps (too many possible maxima), the mirror ties.
     assert stats["nonfinite"] == 1 and stats["crowded"] >= 2 and stats["close"] >= 1
@@ -106,7 +107,7 @@ def _perturbed(eps_scale, rng, bad=False):
         q_approx = (q + (10 * eps[:, None, None] if bad else noise)).astype(np.float32)
         # float32 rounding of the perturbed value adds up to half an ulp: widen eps for it.
         eps = eps + np.abs(q_approx).max((1, 2)) * 2.0**-24
-        return q_approx, fast.maybe_mask(q_approx, eps), eps
+        return q_approx, decode_fast.maybe_mask(q_approx, eps), eps
 
     return approx
 
@@ -117,40 +118,42 @@ def test_any_approximation_within_its_bound_gives_exact_peaks(fixture):
     want = _slow(raw, 3)
     for eps_scale in (1e-6, 1e-3, 3e-2):  # coarser and coarser: more images recomputed
         stats = {}
-        got = fast.detect_grasps_raw(raw, 3, approx=_perturbed(eps_scale, rng), stats=stats)
+        got = decode_fast.detect_grasps_raw(raw, 3, approx=_perturbed(eps_scale, rng), stats=stats)
         np.testing.assert_array_equal(got, want)
     assert stats["recomputed"] > 8  # at 3e-2 some fixture maps cannot be decided either
 
 
 def test_a_broken_bound_is_detected(fixture):
     with pytest.raises(RuntimeError, match="error bound does not hold"):
-        fast.detect_grasps_raw(
+        decode_fast.detect_grasps_raw(
             fixture["raw"][:4], 1, approx=_perturbed(1e-6, np.random.default_rng(0), bad=True)
         )
 
 
 def test_float64_and_bad_input():
     raw = _hard_raw(np.random.default_rng(3)).astype(np.float64)
-    np.testing.assert_array_equal(fast.detect_grasps_raw(raw, 2), _slow(raw, 2))
+    np.testing.assert_array_equal(decode_fast.detect_grasps_raw(raw, 2), _slow(raw, 2))
     with pytest.raises(ValueError, match=r"\(N, 4, H, W\)"):
-        fast.detect_grasps_raw(np.zeros((2, 3, 8, 8), np.float32))
+        decode_fast.detect_grasps_raw(np.zeros((2, 3, 8, 8), np.float32))
     small = np.zeros((2, 4, 30, 30), np.float32)  # no pixel 20 px from every border
-    assert np.isnan(fast.detect_grasps_raw(small, 2)).all()
+    assert np.isnan(decode_fast.detect_grasps_raw(small, 2)).all()
 
 
 @pytest.mark.parametrize("path", ["numpy", "jax"])
 def test_width_scale_is_the_post_processing_factor(fixture, path):
     # A network trained with widths / 112 (the authors' GR-ConvNets) is post-processed x 112:
     # the same peaks and angles, openings and jaws of the maps post_process(raw, 112) gives.
-    approx = None if path == "numpy" else grasp_jax._approx_quality
+    approx = None if path == "numpy" else decode_jax._approx_quality
     raw = fixture["raw"]
-    got = fast.detect_grasps_raw(raw, 3, approx=approx, width_scale=112.0)
+    got = decode_fast.detect_grasps_raw(raw, 3, approx=approx, width_scale=112.0)
     want = pp.detect_grasps(*pp.post_process(raw, width_scale=112.0), num_peaks=3)
     np.testing.assert_array_equal(got, want)
     default = _slow(raw, 3)
     np.testing.assert_array_equal(got[..., :3], default[..., :3])
     np.testing.assert_allclose(got[..., 3:], default[..., 3:] * 112 / 150, rtol=1e-6)
     if path == "jax":
-        np.testing.assert_array_equal(grasp_jax.detect_grasps_exact(raw, 3, width_scale=112.0), got)
-        _, _, w = grasp_jax.post_process(np.moveaxis(raw, 1, -1), 112.0)
+        np.testing.assert_array_equal(
+            decode_jax.detect_grasps_exact(raw, 3, width_scale=112.0), got
+        )
+        _, _, w = decode_jax.post_process(np.moveaxis(raw, 1, -1), 112.0)
         np.testing.assert_allclose(w, pp.post_process(raw, 112.0)[2], rtol=1e-5, atol=1e-4)

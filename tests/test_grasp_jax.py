@@ -1,4 +1,4 @@
-"""hmt_jax.grasp_jax (in-graph post-processing for exports) against the numpy evaluator."""
+"""hmt_jax.grasp.decode_jax (in-graph post-processing for exports) against the numpy evaluator."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from hmt_jax import grasp_jax as gj
-from hmt_jax.grasp import postprocess as pp
+from hmt_jax.grasp import decode_jax as gj
+from hmt_jax.grasp import decode_reference as pp
 from hmt_jax.grasp.geometry import grasp_to_points
 from hmt_jax.testing import FIXTURES
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hmt_jax.grasp.postprocess import (
+from hmt_jax.grasp.decode_reference import (
     detect_grasps,
     detect_grasps_reference,
     peak_positions,

@@ -93,24 +93,21 @@ def _reachable(graph, start: str) -> set[str]:
 # prefix listed.
 ROWS = (
     ("base", ("hmt_jax.config", "hmt_jax.cli", "hmt_jax.files", "hmt_jax.parallel")),
-    ("grasps", ("hmt_jax.grasp", "hmt_jax.grasp_jax", "hmt_jax.evaluation")),
+    ("grasps", ("hmt_jax.grasp",)),
     ("network", ("hmt_jax.models", "hmt_jax.ops")),
-    ("robot side", ("hmt_jax.predict", "hmt_jax.planning", "hmt_jax.inference",
-                    "hmt_jax.export", "hmt_jax.export_onnx", "hmt_jax.weights")),
+    ("robot side", ("hmt_jax.deploy",)),
     ("data", ("hmt_jax.data", "hmt_jax.datasets")),
-    ("state", ("hmt_jax.checkpoints", "hmt_jax.workdir", "hmt_jax.state")),
-    ("run", ("hmt_jax.train_lib", "hmt_jax.evaluate_lib", "hmt_jax.evaluate_weights",
-             "hmt_jax.diagnose", "hmt_jax.sim", "hmt_jax.figures")),
-    ("commands", ("hmt_jax.experiments", "hmt_jax.sim.table", "hmt_jax.tools",
-                  "hmt_jax.testing", "hmt_jax")),
+    ("state", ("hmt_jax.train",)),
+    ("run", ("hmt_jax.train.trainer", "hmt_jax.evaluate", "hmt_jax.sim", "hmt_jax.figures")),
+    ("commands", ("hmt_jax.experiments", "hmt_jax.tools", "hmt_jax.testing", "hmt_jax")),
 )  # fmt: skip
 # The imports that go up a row today, each inside the function that needs it (the
-# architecture doc names them): loading a checkpoint from the robot side, and the
-# physics-labelled dataset driving the simulator.
+# architecture doc names them): loading a checkpoint from the robot side and from a weights
+# file, and the physics-labelled dataset driving the simulator.
 UPWARD = {
-    ("hmt_jax.export", "hmt_jax.checkpoints"),
-    ("hmt_jax.predict", "hmt_jax.checkpoints"),
-    ("hmt_jax.weights", "hmt_jax.checkpoints"),
+    ("hmt_jax.deploy.export", "hmt_jax.train.checkpoints"),
+    ("hmt_jax.deploy.predictor", "hmt_jax.train.checkpoints"),
+    ("hmt_jax.models.weights", "hmt_jax.train.checkpoints"),
     ("hmt_jax.data.sim_grasp", "hmt_jax.sim.camera"),
     ("hmt_jax.data.sim_grasp", "hmt_jax.sim.gripper"),
     ("hmt_jax.data.sim_grasp", "hmt_jax.sim.policies"),
@@ -142,7 +139,7 @@ def test_the_cycle_finder_finds_a_planted_circle():
 
 def test_no_import_circles():
     graph = import_graph()
-    assert "hmt_jax.train_lib" in graph and graph["hmt_jax.train_lib"]
+    assert "hmt_jax.train.trainer" in graph and graph["hmt_jax.train.trainer"]
     assert _cycles(graph) == []
 
 
@@ -151,9 +148,10 @@ def test_the_robot_side_does_not_load_the_training_side():
     ``GraspPredictor.from_checkpoint`` reaches them, when called (tests/test_packaging.py runs
     the robot side where the training packages are not installed)."""
     graph = import_graph(load_time=True)
-    training = {"hmt_jax.train_lib", "hmt_jax.checkpoints", "hmt_jax.state", "hmt_jax.data"}
-    for robot in ("hmt_jax.predict", "hmt_jax.planning", "hmt_jax.inference"):
-        reached = _reachable(graph, robot)
-        assert not {m for m in reached if m in training or m.startswith("hmt_jax.data.")}, robot
-    assert "hmt_jax.predict" in _reachable(graph, "hmt_jax.planning")  # the graph sees imports
-    assert "hmt_jax.checkpoints" in _reachable(import_graph(), "hmt_jax.predict")
+    training = ("hmt_jax.train", "hmt_jax.evaluate", "hmt_jax.data")
+    for robot in ("predictor", "planning", "inference"):
+        reached = _reachable(graph, "hmt_jax.deploy." + robot)
+        assert not {m for m in reached if m.startswith(training)}, robot
+    # the graph sees imports
+    assert "hmt_jax.deploy.predictor" in _reachable(graph, "hmt_jax.deploy.planning")
+    assert "hmt_jax.train.checkpoints" in _reachable(import_graph(), "hmt_jax.deploy.predictor")

@@ -125,7 +125,7 @@ def _params(workdir: Path):
     load onto another device count, as evaluation does)."""
     from flax import nnx
 
-    from hmt_jax.checkpoints import load_model
+    from hmt_jax.train.checkpoints import load_model
 
     model, _ = load_model(workdir / "checkpoints")
     return int(ocp.CheckpointManager((workdir / "checkpoints").absolute()).latest_step()), (

@@ -64,7 +64,7 @@ def test_a_wheel_outside_the_repository_builds_synthetic_grasp_and_trains(wheel,
         assert "site-packages" in hmt_jax.datasets.__path__[0], hmt_jax.datasets.__path__
         from hmt_jax.config import Config
         from hmt_jax.data import prepare
-        from hmt_jax.train_lib import train_and_evaluate
+        from hmt_jax.train.trainer import train_and_evaluate
         prepare("synthetic_grasp", "tfds", config="smoke")
         # GG-CNN2 compiles in seconds (the tiny HMT in tens): what is tested is the install.
         cfg = Config(dataset="synthetic_grasp", dataset_config="smoke", data_dir="tfds",
@@ -86,8 +86,8 @@ def test_an_export_is_served_by_jax_numpy_and_opencv_only(wheel, tmp_path):
     from flax import nnx
 
     from hmt_jax.config import Config
-    from hmt_jax.export import export_model
-    from hmt_jax.train_lib import build_model
+    from hmt_jax.deploy.export import export_model
+    from hmt_jax.train.trainer import build_model
 
     cfg = Config(preset="tiny", image_size=64)
     model = build_model(cfg, rngs=nnx.Rngs(0))

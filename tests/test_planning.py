@@ -1,4 +1,4 @@
-"""hmt_jax.planning: a network's grasps fitted to the depth image and checked for the hand's
+"""hmt_jax.deploy.planning: a network's grasps fitted to the depth image and checked for the hand's
 clearance, on rendered height fields (numpy only, no physics)."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from hmt_jax.planning import (
+from hmt_jax.deploy.planning import (
     GraspPlanner,
     HandGeometry,
     fit_grasp,
@@ -18,7 +18,7 @@ from hmt_jax.planning import (
     pixel_grasp,
     world_to_pixel,
 )
-from hmt_jax.predict import CameraModel, GraspPredictor, PixelGrasps
+from hmt_jax.deploy.predictor import CameraModel, GraspPredictor, PixelGrasps
 
 CAM_H = 0.75  # camera above the table, metres
 F = 500.0  # px

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hmt_jax.predict import CameraModel, GraspPredictor, PixelGrasps
+from hmt_jax.deploy.predictor import CameraModel, GraspPredictor, PixelGrasps
 
 
 def _rot_x(theta):

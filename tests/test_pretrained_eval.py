@@ -14,9 +14,9 @@ import evaluate
 from hmt_jax.config import Config
 from hmt_jax.data.jacquard_reference import list_views, load_view, reference_resize
 from hmt_jax.models.grconvnet import GRConvNet, grconvnet_torch_state_dict
+from hmt_jax.models.weights import WeightsFileError, read_weights, write_weights
 from hmt_jax.testing import FIXTURES
 from hmt_jax.tools import parity
-from hmt_jax.weights import WeightsFileError, read_weights, write_weights
 
 FIXTURE = FIXTURES / "grconvnet_pretrained_0.npz"
 
@@ -146,7 +146,7 @@ def test_reference_protocol_refuses_what_it_is_not(pretrained, tmp_path, capsys)
 
 
 def test_default_protocol_subset_all_and_width_scale(small_weights, smoke_dir, tmp_path):
-    from hmt_jax.evaluate_weights import evaluate_weights
+    from hmt_jax.evaluate.pretrained import evaluate_weights
 
     common = dict(
         dataset="synthetic_grasp", dataset_config="smoke", data_dir=str(smoke_dir), image_size=64
@@ -178,15 +178,15 @@ def test_default_protocol_subset_all_and_width_scale(small_weights, smoke_dir, t
 def test_init_weights_fine_tunes_from_the_file(small_weights, smoke_dir, tmp_path, monkeypatch):
     import jax.numpy as jnp
 
-    from hmt_jax import train_lib
-    from hmt_jax.checkpoints import load_model
+    from hmt_jax.train import trainer
+    from hmt_jax.train.checkpoints import load_model
 
     # The train step replaced by one that changes nothing (its compilation costs ~30 s on
     # two cores), so the run's checkpoint holds exactly the weights it started from.
     def still(graphdef, loss="mean", width_weight=1.0):
         return lambda state, batch: (state, {"loss": jnp.float32(0.5), "finite": jnp.bool_(True)})
 
-    monkeypatch.setattr(train_lib, "make_train_step", still)
+    monkeypatch.setattr(trainer, "make_train_step", still)
     cfg = Config.for_dataset(
         "synthetic_grasp",
         dataset_config="smoke",
@@ -199,7 +199,7 @@ def test_init_weights_fine_tunes_from_the_file(small_weights, smoke_dir, tmp_pat
         max_steps_per_epoch=1,
         batch_size=4,
     )
-    train_lib.train_and_evaluate(cfg, tmp_path / "run")
+    trainer.train_and_evaluate(cfg, tmp_path / "run")
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
     assert (saved["channel_size"], saved["dropout"], saved["width_scale"]) == (4, 0.1, 112.0)
     assert saved["init_weights"] == str(small_weights.resolve())
@@ -209,16 +209,16 @@ def test_init_weights_fine_tunes_from_the_file(small_weights, smoke_dir, tmp_pat
     np.testing.assert_array_equal(model.res[4].bn2.var[...], sd["res5.bn2.running_var"])
     np.testing.assert_array_equal(model.heads.bias[1], sd["cos_output.bias"][0])
     with pytest.raises(WeightsFileError, match=r"--init-weights .*input channels.*--modality d"):
-        train_lib.train_and_evaluate(cfg.replace(modality="d"), tmp_path / "bad")
+        trainer.train_and_evaluate(cfg.replace(modality="d"), tmp_path / "bad")
     with pytest.raises(WeightsFileError, match=r"channel size: the file has 4, the network 32"):
-        train_lib.train_and_evaluate(cfg.replace(channel_size=32), tmp_path / "bad")
+        trainer.train_and_evaluate(cfg.replace(channel_size=32), tmp_path / "bad")
     with pytest.raises(ValueError, match="--init-weights: apply to --model grconvnet only"):
         Config(init_weights=str(small_weights))
 
 
 def test_predictor_and_export_from_weights(small_weights, tmp_path, capsys):
-    from hmt_jax import export
-    from hmt_jax.predict import GraspPredictor
+    from hmt_jax.deploy import export
+    from hmt_jax.deploy.predictor import GraspPredictor
 
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, (80, 96, 3), dtype=np.uint8)

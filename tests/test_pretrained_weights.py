@@ -1,4 +1,4 @@
-"""Weights files (hmt_jax.weights) and the GR-ConvNet torch import: the authors' Cornell
+"""Weights files (hmt_jax.models.weights) and the GR-ConvNet torch import: the authors' Cornell
 network against the reference's recorded outputs, any channel size, the reference's per-head
 dropout, and every bad file named with what differs."""
 
@@ -18,14 +18,14 @@ from hmt_jax.models.grconvnet import (
     load_torch_grconvnet,
     xavier,
 )
-from hmt_jax.testing import FIXTURES, SHARED
-from hmt_jax.tools import parity
-from hmt_jax.weights import (
+from hmt_jax.models.weights import (
     WeightsFileError,
     grconvnet_from_weights,
     read_weights,
     write_weights,
 )
+from hmt_jax.testing import FIXTURES, SHARED
+from hmt_jax.tools import parity
 
 FIXTURE = FIXTURES / "grconvnet_pretrained_0.npz"
 # One compiled program per model and mode instead of op-by-op dispatch (3x faster here).
@@ -150,7 +150,7 @@ def test_weights_file_errors_say_what_differs(tmp_path):
     with pytest.raises(WeightsFileError, match="input channels.*; channel size"):
         grconvnet_from_weights(good, in_channels=3, channel_size=32)
     # An existing model of other channels.
-    from hmt_jax.weights import load_grconvnet_weights
+    from hmt_jax.models.weights import load_grconvnet_weights
 
     with pytest.raises(WeightsFileError, match="channel size: the file has 16, the network 32"):
         load_grconvnet_weights(GRConvNet(4, 32, rngs=nnx.Rngs(0)), good)

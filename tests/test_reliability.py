@@ -22,10 +22,10 @@ import orbax.checkpoint as ocp
 import pytest
 
 from hmt_jax import cli
-from hmt_jax.checkpoints import CheckpointSaveError, DamagedCheckpointError
 from hmt_jax.config import Config
 from hmt_jax.testing import REPO, train_with_signal
-from hmt_jax.workdir import (
+from hmt_jax.train.checkpoints import CheckpointSaveError, DamagedCheckpointError
+from hmt_jax.train.workdir import (
     ConfigChangedError,
     WorkdirBusyError,
     WorkdirLock,
@@ -98,7 +98,7 @@ def test_sigint_finishes_the_pending_save_and_says_what_was_kept(interrupted):
 def test_unfinished_and_damaged_checkpoints_are_named_and_resume_truncates_the_metrics(
     interrupted, data_dir, tmp_path, capsys
 ):
-    from hmt_jax.train_lib import train_and_evaluate
+    from hmt_jax.train.trainer import train_and_evaluate
 
     workdir = tmp_path / "run"
     shutil.copytree(interrupted[0], workdir)
@@ -124,7 +124,7 @@ def test_unfinished_and_damaged_checkpoints_are_named_and_resume_truncates_the_m
 # "Event loop is closed" that cli.run hides from a command line's stderr).
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_evaluate_names_a_damaged_checkpoint(interrupted, tmp_path, capsys):
-    from hmt_jax.evaluate_lib import evaluate as evaluate_run
+    from hmt_jax.evaluate.trained import evaluate as evaluate_run
 
     workdir = tmp_path / "run"
     shutil.copytree(interrupted[0], workdir)
@@ -144,7 +144,7 @@ def test_signals_outside_the_loop_stop_at_once_inside_after_the_step():
     import os
     import signal
 
-    from hmt_jax.checkpoints import TrainingInterrupted, stop_on_signals
+    from hmt_jax.train.checkpoints import TrainingInterrupted, stop_on_signals
 
     before = signal.getsignal(signal.SIGTERM)
     with stop_on_signals() as stop:
@@ -165,7 +165,7 @@ def test_signals_outside_the_loop_stop_at_once_inside_after_the_step():
 def test_full_disk_stops_the_run_at_the_failed_save(data_dir, tmp_path, monkeypatch):
     from orbax.checkpoint._src.handlers import json_checkpoint_handler as jch
 
-    from hmt_jax.train_lib import train_and_evaluate
+    from hmt_jax.train.trainer import train_and_evaluate
 
     real = jch.JsonCheckpointHandler._save_fn
 
@@ -220,7 +220,7 @@ def test_non_finite_hyper_parameters_are_argument_errors(capsys):
 
 def test_a_run_with_only_non_finite_steps_fails_without_a_best_checkpoint(data_dir, tmp_path):
     from hmt_jax.data import make_task
-    from hmt_jax.train_lib import NonFiniteLossError, train_fold
+    from hmt_jax.train.trainer import NonFiniteLossError, train_fold
 
     config, _ = train.parse_args(_args(data_dir))
     task = _NaNImages(make_task(config, workdir=tmp_path))
@@ -248,7 +248,7 @@ class _OneNaNBatchPerEpoch(_NaNImages):
 
 def test_skipped_steps_are_reported_per_epoch(data_dir, tmp_path):
     from hmt_jax.data import make_task
-    from hmt_jax.train_lib import train_fold
+    from hmt_jax.train.trainer import train_fold
 
     config, _ = train.parse_args(_args(data_dir, "--checkpoint-every-steps", "0"))
     task = _OneNaNBatchPerEpoch(make_task(config, workdir=tmp_path))
@@ -277,7 +277,7 @@ def test_a_skipped_step_leaves_the_whole_state_untouched(data_dir, tmp_path):
     import jax
 
     from hmt_jax.data import make_task
-    from hmt_jax.train_lib import all_finite, init_state, make_train_step
+    from hmt_jax.train.trainer import all_finite, init_state, make_train_step
 
     config, _ = train.parse_args(_ggcnn2_args(data_dir, "--lr", "1e9"))
     task = make_task(config, workdir=tmp_path)
@@ -301,9 +301,9 @@ def test_a_skipped_step_leaves_the_whole_state_untouched(data_dir, tmp_path):
 def test_a_diverging_run_stops_naming_the_step_and_keeps_only_finite_models(
     data_dir, tmp_path, capsys
 ):
-    from hmt_jax import export
-    from hmt_jax.checkpoints import NonFiniteModelError, load_model, run_managers, save_state
-    from hmt_jax.train_lib import NonFiniteLossError, all_finite, train_and_evaluate
+    from hmt_jax.deploy import export
+    from hmt_jax.train.checkpoints import NonFiniteModelError, load_model, run_managers, save_state
+    from hmt_jax.train.trainer import NonFiniteLossError, all_finite, train_and_evaluate
 
     config, _ = train.parse_args(_ggcnn2_args(data_dir, "--lr", "1e9"))
     workdir = tmp_path / "run"
@@ -327,7 +327,7 @@ def test_a_diverging_run_stops_naming_the_step_and_keeps_only_finite_models(
     # everything that loads one: evaluation, export, the predictor.
     from flax import nnx
 
-    from hmt_jax.train_lib import init_state
+    from hmt_jax.train.trainer import init_state
 
     graphdef, state = init_state(saved)
     model, opt = nnx.merge(graphdef, state)
@@ -350,7 +350,7 @@ def test_a_diverging_run_stops_naming_the_step_and_keeps_only_finite_models(
 HOLD_LOCK = r"""
 import sys
 sys.path.insert(0, sys.argv[1])
-from hmt_jax.workdir import WorkdirLock
+from hmt_jax.train.workdir import WorkdirLock
 lock = WorkdirLock(sys.argv[2]).acquire()
 print("locked", flush=True)
 sys.stdin.read()
@@ -358,7 +358,7 @@ sys.stdin.read()
 
 
 def test_second_run_on_a_workdir_is_refused_naming_the_holder(tmp_path):
-    from hmt_jax.train_lib import train_and_evaluate
+    from hmt_jax.train.trainer import train_and_evaluate
 
     workdir = tmp_path / "run"
     holder = subprocess.Popen(
@@ -379,7 +379,7 @@ def test_second_run_on_a_workdir_is_refused_naming_the_holder(tmp_path):
 
 
 def test_changed_settings_are_refused_naming_the_fields(tmp_path):
-    from hmt_jax.train_lib import train_and_evaluate
+    from hmt_jax.train.trainer import train_and_evaluate
 
     workdir = tmp_path / "run"
     old = Config.for_dataset("synthetic_grasp", preset="tiny", epochs=2)
@@ -441,8 +441,8 @@ def test_bad_flags_fail_before_the_dataset_is_built(capsys):
 
 
 def test_evaluate_a_missing_folder_creates_nothing(tmp_path, capsys):
-    from hmt_jax.checkpoints import load_model
-    from hmt_jax.evaluate_lib import evaluate as evaluate_run
+    from hmt_jax.evaluate.trained import evaluate as evaluate_run
+    from hmt_jax.train.checkpoints import load_model
 
     missing = tmp_path / "nowhere"
     with pytest.raises(FileNotFoundError, match="no such run folder or checkpoint"):
@@ -457,14 +457,13 @@ def test_evaluate_a_missing_folder_creates_nothing(tmp_path, capsys):
 
 
 def test_export_cli_one_line_for_a_missing_checkpoint(tmp_path, capsys):
-    from hmt_jax import export
+    from hmt_jax.deploy import export
 
     argv = ["--checkpoint", str(tmp_path / "none"), "--out", str(tmp_path / "m.hmt")]
-    assert cli.run(export.main, argv, prog="python -m hmt_jax.export") == 2
+    assert cli.run(export.main, argv, prog="python -m hmt_jax.deploy.export") == 2
     err = capsys.readouterr().err
-    assert (
-        err == f"python -m hmt_jax.export: error: {tmp_path / 'none'}: no such checkpoint folder\n"
-    )
+    want = f"{tmp_path / 'none'}: no such checkpoint folder"
+    assert err == f"python -m hmt_jax.deploy.export: error: {want}\n"
     assert list(tmp_path.iterdir()) == []
 
 
@@ -551,7 +550,7 @@ def test_diagnose_names_a_missing_or_empty_folder_and_writes_nothing(tmp_path):
     ):
         # python -m: what was a 15-line traceback (and a diagnosis/ beside the folder)
         proc = subprocess.run(
-            [sys.executable, "-m", "hmt_jax.diagnose", "--workdir", str(path)],
+            [sys.executable, "-m", "hmt_jax.evaluate.diagnose", "--workdir", str(path)],
             cwd=REPO,
             capture_output=True,
             text=True,
@@ -559,13 +558,13 @@ def test_diagnose_names_a_missing_or_empty_folder_and_writes_nothing(tmp_path):
         )
         assert proc.returncode == 2, proc.stderr[-2000:]
         assert proc.stderr.count("\n") == 1, proc.stderr
-        assert proc.stderr.startswith(f"python -m hmt_jax.diagnose: error: {needle}")
+        assert proc.stderr.startswith(f"python -m hmt_jax.evaluate.diagnose: error: {needle}")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty"]
     assert list(empty.iterdir()) == []
 
 
 def test_loss_terms_figure_of_a_run_with_a_wholly_skipped_epoch():
-    from hmt_jax.diagnose import loss_terms_figure
+    from hmt_jax.evaluate.diagnose import loss_terms_figure
 
     rows = [
         {"epoch": 1, "train_loss": 1.2, "train_cos": 0.5, "val_accuracy": 0.1},
@@ -578,7 +577,7 @@ def test_loss_terms_figure_of_a_run_with_a_wholly_skipped_epoch():
 
 
 def test_evaluate_names_a_run_without_best_and_a_renamed_step_folder(tmp_path, capsys):
-    from hmt_jax.checkpoints import load_model
+    from hmt_jax.train.checkpoints import load_model
 
     run = tmp_path / "run"
     for d in ("checkpoints/2/state", "checkpoints/3/state", "best"):  # no best model yet
@@ -602,7 +601,7 @@ def test_evaluate_names_a_run_without_best_and_a_renamed_step_folder(tmp_path, c
 @pytest.fixture(scope="module")
 def ggcnn2_run(data_dir, tmp_path_factory):
     """A finished GG-CNN2 run: 1 epoch of 2 steps."""
-    from hmt_jax.train_lib import train_and_evaluate
+    from hmt_jax.train.trainer import train_and_evaluate
 
     workdir = tmp_path_factory.mktemp("ggcnn2") / "run"
     config, _ = train.parse_args(
@@ -615,8 +614,8 @@ def ggcnn2_run(data_dir, tmp_path_factory):
 def test_allow_changed_config_with_another_network_is_one_line_and_changes_nothing(
     ggcnn2_run, tmp_path, capsys, monkeypatch
 ):
-    from hmt_jax.checkpoints import CheckpointMismatchError
-    from hmt_jax.train_lib import parameter_shapes, train_and_evaluate
+    from hmt_jax.train.checkpoints import CheckpointMismatchError
+    from hmt_jax.train.trainer import parameter_shapes, train_and_evaluate
 
     config, original = ggcnn2_run
     workdir = tmp_path / "run"
@@ -659,8 +658,8 @@ def test_allow_changed_config_with_another_network_is_one_line_and_changes_nothi
 def test_evaluate_records_the_step_and_says_when_a_training_holds_the_run(
     ggcnn2_run, tmp_path, capsys
 ):
-    from hmt_jax.evaluate_lib import evaluate as evaluate_run
-    from hmt_jax.workdir import training_holder
+    from hmt_jax.evaluate.trained import evaluate as evaluate_run
+    from hmt_jax.train.workdir import training_holder
 
     _, workdir = ggcnn2_run
     holder = subprocess.Popen(

@@ -13,7 +13,7 @@ import pytest
 
 pytest.importorskip("pybullet", reason="pybullet (the sim extra) is not installed")
 
-from hmt_jax.predict import GraspPredictor  # noqa: E402
+from hmt_jax.deploy.predictor import GraspPredictor  # noqa: E402
 from hmt_jax.sim import runner, scenes  # noqa: E402
 from hmt_jax.sim.camera import CameraConfig, render  # noqa: E402
 from hmt_jax.sim.policies import (  # noqa: E402
@@ -470,14 +470,13 @@ def test_cli_writes_results_figures_and_gif(box_dir, tmp_path, capsys):
 
 
 def test_experiments_sim_table_reuses_finished_cells(box_dir, tmp_path, monkeypatch):
-    from hmt_jax import experiments
-    from hmt_jax.experiments import RunConflictError
-    from hmt_jax.sim import table
+    from hmt_jax.cli import RunConflictError
+    from hmt_jax.experiments import paper, sim_tables
 
     work = tmp_path / "table"
     args = ["sim", "--policies", "random,analytic", "--scenarios", "isolated"]
     args += ["--objects-dir", str(box_dir), "--trials", "2", "--workdir", str(work)]
-    assert experiments.main(args) == 0
+    assert paper.main(args) == 0
     md = (work / "sim.md").read_text()
     assert "| analytic | 100.0 [34, 100] (2) |" in md  # Wilson's 95% interval of 2 of 2
     assert "| isolated: object | random | analytic |" in md  # the paper's per-object layout
@@ -488,16 +487,16 @@ def test_experiments_sim_table_reuses_finished_cells(box_dir, tmp_path, monkeypa
     def no_run(*a, **k):
         raise AssertionError("a finished cell was run again")
 
-    monkeypatch.setattr(table, "run", no_run)
-    assert experiments.main(args) == 0  # everything reused
+    monkeypatch.setattr(sim_tables, "run", no_run)
+    assert paper.main(args) == 0  # everything reused
     with pytest.raises(RunConflictError, match="trials: 2 there, 3 here"):
-        experiments.main([*args[:-4], "--trials", "3", "--workdir", str(work)])
+        paper.main([*args[:-4], "--trials", "3", "--workdir", str(work)])
 
 
 def test_table_rows_of_seeds_and_planners_and_their_mean_and_spread(tmp_path):
-    from hmt_jax.sim import table
+    from hmt_jax.experiments import sim_tables
 
-    rows = table.parse_rows("random,hmt=runs/a+runs/b, runs/c", ["clearance", "top1"])
+    rows = sim_tables.parse_rows("random,hmt=runs/a+runs/b, runs/c", ["clearance", "top1"])
     assert [(r.label, r.members) for r in rows] == [
         ("random", ("random",)),
         ("hmt (clearance)", ("runs/a", "runs/b")),
@@ -505,24 +504,24 @@ def test_table_rows_of_seeds_and_planners_and_their_mean_and_spread(tmp_path):
         ("c (clearance)", ("runs/c",)),
         ("c (top1)", ("runs/c",)),
     ]
-    assert table.cell_dir(tmp_path, "runs/a", "light", "top1") == tmp_path / "a-top1-light"
-    assert table.cell_dir(tmp_path, "analytic", "light") == tmp_path / "analytic-light"
+    assert sim_tables.cell_dir(tmp_path, "runs/a", "light", "top1") == tmp_path / "a-top1-light"
+    assert sim_tables.cell_dir(tmp_path, "analytic", "light") == tmp_path / "analytic-light"
     for bad in ("runs/a+runs/b", "x=analytic+random", "x="):
         with pytest.raises(ValueError, match="--policies"):
-            table.parse_rows(bad, ["clearance"])
+            sim_tables.parse_rows(bad, ["clearance"])
 
     def res(ok, n, repeats, removed, objects):
         summary = dict(successes=ok, attempts=n, repeats=repeats, removed=removed,
                        objects=objects)  # fmt: skip
         return {"summary": summary, "causes": {"collision": n - ok}, "per_object": {}}
 
-    cell = table._cell([res(8, 10, 0, 8, 10), res(6, 10, 2, 6, 10)])
+    cell = sim_tables._cell([res(8, 10, 0, 8, 10), res(6, 10, 2, 6, 10)])
     g, d = cell["grasp_success"], cell["distinct_success"]
     assert g["rate"] == pytest.approx(0.7) and g["sd"] == pytest.approx(math.sqrt(0.02))
     assert d["per_run"] == [0.8, 0.75] and d["n"] == 18 and g["ci95"] is None
     assert cell["causes"] == {"collision": 6}
-    assert table._pct(g) == "70.0 ± 14.1 (2 runs, 20)"
-    assert table._cell([res(8, 10, 0, 8, 10), None])["status"] == "pending"
+    assert sim_tables._pct(g) == "70.0 ± 14.1 (2 runs, 20)"
+    assert sim_tables._cell([res(8, 10, 0, 8, 10), None])["status"] == "pending"
 
 
 def test_analytic_width_on_a_drawn_mask():
@@ -543,7 +542,7 @@ def test_analytic_width_on_a_drawn_mask():
 
 
 def test_each_command_line_makes_its_sim_config_from_the_flags_it_has():
-    from hmt_jax.sim import table
+    from hmt_jax.experiments import sim_tables
 
     sim_args = runner.parse_args(
         ["--scenario", "light", "--trials", "3", "--num-objects", "4", "--camera-height", "0.9"]
@@ -553,7 +552,7 @@ def test_each_command_line_makes_its_sim_config_from_the_flags_it_has():
     assert cfg.camera.height_m == 0.9
 
     # the table's parser has no --num-objects or camera flags: those keep SimConfig's defaults
-    t_args = table.parse_args(["--trials", "5", "--depth-noise", "--max-failures", "2"])
+    t_args = sim_tables.parse_args(["--trials", "5", "--depth-noise", "--max-failures", "2"])
     cfg = runner.sim_config_from_args(t_args, scenario="moderate", policy="random")
     assert (cfg.scenario, cfg.policy, cfg.trials, cfg.max_failures) == ("moderate", "random", 5, 2)
     assert cfg.depth_noise and cfg.camera.noise

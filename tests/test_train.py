@@ -69,11 +69,11 @@ def _run_cli(args, check=True):
 
 
 def test_train_resume_evaluate_export_predict(data_dir, tmp_path):
-    from hmt_jax.checkpoints import load_model
-    from hmt_jax.evaluate_lib import evaluate
-    from hmt_jax.export import export_model, inference_fn, load_exported
-    from hmt_jax.predict import GraspPredictor
-    from hmt_jax.train_lib import train_and_evaluate
+    from hmt_jax.deploy.export import export_model, inference_fn, load_exported
+    from hmt_jax.deploy.predictor import GraspPredictor
+    from hmt_jax.evaluate.trained import evaluate
+    from hmt_jax.train.checkpoints import load_model
+    from hmt_jax.train.trainer import train_and_evaluate
 
     cfg = _config(data_dir, rank="slack")  # a ranking of its own, to follow it everywhere
     workdir = tmp_path / "run"
@@ -186,7 +186,7 @@ import jax, jax.numpy as jnp, numpy as np, optax
 from flax import nnx
 from hmt_jax import parallel
 from hmt_jax.config import Config
-from hmt_jax.train_lib import build_model, build_optimizer, make_train_step
+from hmt_jax.train.trainer import build_model, build_optimizer, make_train_step
 assert jax.device_count() == 2, jax.devices()
 cfg = Config(preset="tiny", batch_size=4, scan_impl=sys.argv[1])
 rng = np.random.default_rng(0)
@@ -278,7 +278,7 @@ class _NaNTask:
 
 
 def test_nonfinite_steps_are_skipped_then_stop_the_run(tmp_path):
-    from hmt_jax.train_lib import NonFiniteLossError, train_fold
+    from hmt_jax.train.trainer import NonFiniteLossError, train_fold
 
     cfg = Config(model="ggcnn2", preset="tiny", batch_size=4, epochs=3, max_consecutive_nonfinite=2)
     with pytest.raises(
@@ -291,11 +291,11 @@ def test_real_jacquard_samples_train_evaluate_export_predict(jacquard_samples, t
     """The same path on the real Jacquard sample pack (48 views), in place in ../shared."""
     import cv2
 
-    from hmt_jax.checkpoints import load_model
-    from hmt_jax.evaluate_lib import evaluate
-    from hmt_jax.export import export_model
-    from hmt_jax.predict import GraspPredictor
-    from hmt_jax.train_lib import train_and_evaluate
+    from hmt_jax.deploy.export import export_model
+    from hmt_jax.deploy.predictor import GraspPredictor
+    from hmt_jax.evaluate.trained import evaluate
+    from hmt_jax.train.checkpoints import load_model
+    from hmt_jax.train.trainer import train_and_evaluate
 
     cfg = Config.for_dataset(
         "jacquard",
@@ -327,7 +327,7 @@ def test_real_jacquard_samples_train_evaluate_export_predict(jacquard_samples, t
 
 
 def test_learning_rate_schedules():
-    from hmt_jax.train_lib import learning_rate
+    from hmt_jax.train.trainer import learning_rate
 
     assert learning_rate(Config(lr=3e-4, lr_schedule="constant"), 100) == 3e-4
     sched = learning_rate(Config(lr=1e-3, lr_schedule="cosine"), 100)
@@ -340,8 +340,8 @@ def test_learning_rate_schedules():
 
 
 def test_positive_loss_run_writes_its_curve_and_a_diagnosis(data_dir, tmp_path):
-    from hmt_jax.diagnose import CAUSES, diagnose
-    from hmt_jax.train_lib import train_and_evaluate
+    from hmt_jax.evaluate.diagnose import CAUSES, diagnose
+    from hmt_jax.train.trainer import train_and_evaluate
 
     # GG-CNN2: the loss terms, the curve and the diagnosis are the loop's, whatever the network.
     cfg = _config(
@@ -373,7 +373,7 @@ def test_positive_loss_run_writes_its_curve_and_a_diagnosis(data_dir, tmp_path):
 
 
 def test_evaluating_on_another_dataset_drops_the_runs_dataset_config():
-    from hmt_jax.evaluate_lib import config_for_evaluation
+    from hmt_jax.evaluate.trained import config_for_evaluation
 
     saved = Config.for_dataset("sim_grasp", dataset_config="isolated-1000", preset="tiny")
     other = config_for_evaluation(saved, {"dataset": "synthetic_grasp", "split": None})

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from hmt_jax.config import Config
-from hmt_jax.diagnose import (
+from hmt_jax.evaluate.diagnose import (
     CAUSES,
     failure_cause,
     nearest_label_opening,

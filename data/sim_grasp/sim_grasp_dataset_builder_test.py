@@ -211,8 +211,8 @@ def test_geometric_labels_are_clear_fitted_grasps_on_cleared_frames(tmp_path):
     """geometric_smoke: 2 builds x 2 frames, no trials. Frame 1 is frame 0 less one object;
     every label's centre is on its object and the hand clears the scene there (rechecked
     with the planner on the stored depth); a frame regenerated alone is its record."""
-    from hmt_jax.planning import fit_grasp, height_map, obstruction
-    from hmt_jax.predict import RobotGrasp
+    from hmt_jax.deploy.planning import fit_grasp, height_map, obstruction
+    from hmt_jax.deploy.predictor import RobotGrasp
     from hmt_jax.sim.camera import CameraConfig
     from hmt_jax.sim.gripper import GripperConfig, hand_geometry
 

@@ -142,7 +142,7 @@ class ReferenceJacquard:
 
     ``subset``: ``"all"`` every view; ``"val"`` what the reference's ``evaluate.py`` scores by
     default (``--split 0.9``, no ``--ds-shuffle``): the views from ``floor(0.9 n)`` on, in
-    sorted order. ``eval_batches`` yields the batches ``hmt_jax.evaluation.evaluate_batches``
+    sorted order. ``eval_batches`` yields the batches ``hmt_jax.grasp.metric.evaluate_batches``
     takes (``image``, ``gt_points``, ``gt_count``, ``rgb``, ``index``, ``valid``)."""
 
     root: Path

@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from hmt_jax.data import raw
-from hmt_jax.planning import height_map
+from hmt_jax.deploy.planning import height_map
 
 # The benchmark camera's centred square: same focal length and pose as its 640 x 480 frame.
 IMAGE_SIZE = 480
@@ -391,8 +391,8 @@ class SceneWorker:
         """Every sampled candidate executed from the saved scene -> (successes, failures)."""
         import pybullet as p
 
-        from hmt_jax.planning import pixel_grasp
-        from hmt_jax.predict import GraspPredictor
+        from hmt_jax.deploy.planning import pixel_grasp
+        from hmt_jax.deploy.predictor import GraspPredictor
         from hmt_jax.sim.gripper import CAUSES, STROKE_M
         from hmt_jax.sim.scenes import scene_rng
 
@@ -453,8 +453,8 @@ class SceneWorker:
 
         Each kept rectangle is the fitted grasp: centred on the object, opened to its extent
         between the fingers (the executor adds the margin), jaws 2 cm."""
-        from hmt_jax.planning import fit_grasp, obstruction, pixel_grasp
-        from hmt_jax.predict import GraspPredictor
+        from hmt_jax.deploy.planning import fit_grasp, obstruction, pixel_grasp
+        from hmt_jax.deploy.predictor import GraspPredictor
         from hmt_jax.sim.gripper import FINGER_ACROSS_M, hand_geometry
         from hmt_jax.sim.policies import AnalyticPolicy
 

@@ -40,7 +40,7 @@ class SceneConfig:
     scene's count uniformly from that range; ``gap_px`` is the range of the free gap kept
     around each object (0: objects may touch); ``tall`` is the share of boxes and cylinders
     12-26 cm tall (a chips can, a standing cereal box); ``hand_labels`` keeps a grasp only if
-    the parallel-jaw hand (``hmt_jax.planning.HandGeometry``: two 26 x 21 mm fingers outside
+    the parallel-jaw hand (``hmt_jax.deploy.planning.HandGeometry``: two 26 x 21 mm fingers outside
     the opening plus its 2 cm margin, reaching 3 cm below the grasped surface, and the
     204 x 63 mm palm 3.9 cm above them) meets nothing on the way down."""
 
@@ -398,7 +398,7 @@ def hand_free(centre, angle, length, height, hand=None) -> np.ndarray:
     ``PX_METRES`` per pixel, the fingers (opened to the opening + the margin) and the palm
     of ``hand`` (``HandGeometry()``) clear everything under them, the pads ``finger_depth_m``
     below the surface at the centre. Footprint points off the image count as free table."""
-    from hmt_jax.planning import HandGeometry, box_points, hand_boxes
+    from hmt_jax.deploy.planning import HandGeometry, box_points, hand_boxes
 
     hand = hand or HandGeometry()
     h, w = height.shape

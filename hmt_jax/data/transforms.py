@@ -45,7 +45,7 @@ import cv2
 import numpy as np
 
 from hmt_jax.config import MODALITY_CHANNELS as MODALITIES  # noqa: F401 (modality -> channels)
-from hmt_jax.inference import network_input, normalise_depth, normalise_rgb  # noqa: F401
+from hmt_jax.deploy.inference import network_input, normalise_depth, normalise_rgb  # noqa: F401
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,19 +7,20 @@ positive anti-clockwise. See docs/evaluation.md for the protocol.
 Network output -> grasps: four paths, each for one use. The first three return identical
 grasps (tested); the fourth the same but for near-ties.
 
-- ``postprocess.post_process`` + ``postprocess.detect_grasps`` (numpy, scipy): the
+- ``decode_reference.post_process`` + ``decode_reference.detect_grasps`` (numpy, scipy): the
   reference's post-processing and ``peak_local_max``, bit for bit, on whole smoothed maps.
   The definition the others are tested against; also what the figures draw.
-- ``fast.detect_grasps_raw`` (numpy): the same grasps from the raw maps, smoothing only the
-  patches around the peaks and certifying the peaks instead of max-filtering every pixel;
+- ``decode_fast.detect_grasps_raw`` (numpy): the same grasps from the raw maps, smoothing only
+  the patches around the peaks and certifying the peaks instead of max-filtering every pixel;
   the fast evaluator where JAX is not wanted.
-- ``hmt_jax.grasp_jax.detect_grasps_exact`` (jitted JAX quality map + ``fast``'s
+- ``decode_jax.detect_grasps_exact`` (jitted JAX quality map + ``decode_fast``'s
   certification): the reference's grasps exactly, the fastest (docs/benchmarks.md); the
-  evaluator of training and ``evaluate.py`` (``hmt_jax.evaluation.score_predictions``).
-- ``hmt_jax.grasp_jax.post_process`` + ``hmt_jax.grasp_jax.detect_grasps`` (JAX, all in the
-  graph, jit-able with a symbolic batch): the post-processing inside exports and
-  ``GraspPredictor`` (``hmt_jax.inference``); float32 maps, so on near-ties its peaks can
-  differ from the reference's (docs/evaluation.md, "In-graph post-processing (exports)").
+  evaluator of training and ``evaluate.py`` (``metric.score_predictions``, the rectangle
+  metric over batches).
+- ``decode_jax.post_process`` + ``decode_jax.detect_grasps`` (JAX, all in the graph, jit-able
+  with a symbolic batch): the post-processing inside exports and ``GraspPredictor``
+  (``hmt_jax.deploy.inference``); float32 maps, so on near-ties its peaks can differ from the
+  reference's (docs/evaluation.md, "In-graph post-processing (exports)").
 """
 
 from hmt_jax.grasp.geometry import grasp_to_points, points_to_grasp

@@ -174,7 +174,7 @@ def training_targets(
     """Network targets ``[pos, cos 2a, sin 2a, clip(width, 0, s) / s]``: (..., H, W, 4) float32.
 
     points (..., M, 4, 2), count (...,), shape (H, W), s = ``width_scale``: 150, the factor
-    :func:`hmt_jax.grasp.postprocess.post_process` multiplies the network's width by.
+    :func:`hmt_jax.grasp.decode_reference.post_process` multiplies the network's width by.
     The background has angle 0, hence cos 1 and sin 0, as in the reference. ``quality``:
     "binary" (the reference's ``pos = 1`` on grasp pixels) or "opening" (``pos = 1 - width``
     there; module docstring).

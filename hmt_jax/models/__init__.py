@@ -9,7 +9,7 @@ the HMT-Grasp network and its loss.
 - ``loss``: ``grasp_loss`` / ``grasp_loss_terms`` (smooth L1 on the four maps).
 - ``summary``: ``python -m hmt_jax.models.summary`` (parameters and FLOPs per stage).
 - ``grconvnet``: the baselines ``GRConvNet`` (with the reference's ``state_dict`` import,
-  ``load_torch_grconvnet``; weights files: ``hmt_jax.weights``) and ``GGCNN2``.
+  ``load_torch_grconvnet``; weights files: ``hmt_jax.models.weights``) and ``GGCNN2``.
 """
 
 from hmt_jax.models.hmt import HMT, PRESETS, HMTConfig

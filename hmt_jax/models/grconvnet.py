@@ -312,7 +312,7 @@ def load_torch_grconvnet(model: GRConvNet, state_dict, prefix: str = "") -> None
 def grconvnet_torch_state_dict(model: GRConvNet) -> dict[str, np.ndarray]:
     """The inverse of :func:`load_torch_grconvnet`: our weights as the reference's
     ``state_dict`` (numpy, torch layouts; ``num_batches_tracked`` 0), e.g. to write a fine-tuned
-    network as a weights file (``hmt_jax.weights.write_weights``) or load it into torch."""
+    network as a weights file (``hmt_jax.models.weights.write_weights``) or load it into torch."""
 
     def arr(v):
         return np.asarray(v[...], np.float32)

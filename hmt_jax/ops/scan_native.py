@@ -16,7 +16,7 @@ The kernel is compiled on first use with the system C++ compiler (``$CXX``, defa
 ``~/.cache/hmt_jax/kernels``), keyed by the source, compiler, flags, jax version and CPU, so
 it is built once per machine. ``native_available()`` says whether that works here; ``auto``
 uses ``native`` on CPU only then, and ``fused`` otherwise. CPU only. A default
-``hmt_jax.export`` traces ``fused`` in its place (``jax.export`` gives a custom call no
+``hmt_jax.deploy.export`` traces ``fused`` in its place (``jax.export`` gives a custom call no
 compatibility promise); ``--scan-impl native`` keeps it in a CPU-only artifact that records
 ``KERNEL_ABI`` (docs/deploy.md).
 

@@ -60,7 +60,7 @@ IMPLS = {
 # everywhere) until benchmarks/gpu_check.sh has measured ``pallas`` on a GPU.
 AUTO = {"cpu": "native", "gpu": "associative", "tpu": "associative"}
 # Stand-ins for impls that are not plain XLA, in portable exports (a custom call that
-# jax.export refuses without an opt-in; hmt_jax.export keeps it only on request).
+# jax.export refuses without an opt-in; hmt_jax.deploy.export keeps it only on request).
 EXPORTABLE = {"native": "fused"}
 
 

@@ -14,6 +14,6 @@ configuration, timings) and prints the table; docs/sim.md describes the protocol
 
 Modules: ``scenes`` (object sets, scene construction), ``camera`` (intrinsics, rendering),
 ``gripper`` (the hand and one grasp's execution), ``policies`` (random, analytic, networks
-through ``hmt_jax.predict.GraspPredictor``), ``runner`` (the loop, workers, outputs, CLI),
+through ``hmt_jax.deploy.predictor.GraspPredictor``), ``runner`` (the loop, workers, outputs, CLI),
 ``table`` (``python -m hmt_jax.experiments sim``). Needs the ``sim`` extra (pybullet).
 """

@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from hmt_jax.predict import CameraModel
+from hmt_jax.deploy.predictor import CameraModel
 
 
 @dataclasses.dataclass(frozen=True)

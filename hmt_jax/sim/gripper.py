@@ -32,10 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
-from hmt_jax.planning import HandGeometry
+from hmt_jax.deploy.planning import HandGeometry
 from hmt_jax.sim.scenes import TIME_STEP
 
-# The hand's collision geometry about the pad centre is hmt_jax.planning.HandGeometry's
+# The hand's collision geometry about the pad centre is hmt_jax.deploy.planning.HandGeometry's
 # default (meshes/collision/*.obj): a finger reaches 26 mm outwards from its inner face, 21 mm
 # across, and ends 7 mm below the pad centre; the palm spans 204 x 63 mm and its underside is
 # 39 mm above the pad centre.

@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hmt_jax.planning import GraspPlanner, height_map, obstruction, pixel_grasp
-from hmt_jax.predict import CameraModel, GraspPredictor, PixelGrasps, RobotGrasp
+from hmt_jax.deploy.planning import GraspPlanner, height_map, obstruction, pixel_grasp
+from hmt_jax.deploy.predictor import CameraModel, GraspPredictor, PixelGrasps, RobotGrasp
 from hmt_jax.sim.gripper import FINGER_ACROSS_M, STROKE_M, GripperConfig, hand_geometry
 
 
@@ -199,8 +199,8 @@ PLANNERS = ("clearance", "middle", "top1")
 class NetworkPolicy(Policy):
     """A ``GraspPredictor`` and how its grasps become one to execute (``planner``):
 
-    * ``clearance`` (the default): ``hmt_jax.planning.GraspPlanner``: the quality map's peaks in
-      the network's order, each fitted to the depth between the fingers and checked for the
+    * ``clearance`` (the default): ``deploy.planning.GraspPlanner``: the quality map's peaks in the
+      network's order, each fitted to the depth between the fingers and checked for the
       fingers' and the palm's clearance, a grasp that failed on the unchanged scene not
       proposed again; the first that passes is executed.
     * ``middle``: ``clearance`` with each grasp first moved to the middle of a long object
@@ -321,7 +321,7 @@ def make_policy(
         if not hasattr(GraspPredictor, "from_weights"):
             raise ValueError(
                 f"--policy {spec}: GR-ConvNet weights need GraspPredictor.from_weights, which "
-                "this version of hmt_jax.predict does not have (the weights import is not "
+                "this version of hmt_jax.deploy.predictor does not have (the weights import is not "
                 "available)"
             )
         # The network was trained on openings clip(px, 0, 112) / 112 (../shared/models
@@ -331,7 +331,7 @@ def make_policy(
         )
         return net(predictor)
     if path.is_dir():
-        from hmt_jax.evaluate_lib import fold_checkpoints
+        from hmt_jax.evaluate.trained import fold_checkpoints
 
         checkpoint = fold_checkpoints(path)[0][1]
         return net(GraspPredictor.from_checkpoint(checkpoint, num_grasps))

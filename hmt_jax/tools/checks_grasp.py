@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
+from hmt_jax.grasp.decode_reference import detect_grasps, post_process
 from hmt_jax.grasp.io import parse_cornell_text, read_jacquard_grasps
 from hmt_jax.grasp.iou import rect_iou
 from hmt_jax.grasp.match import match_grasps
-from hmt_jax.grasp.postprocess import detect_grasps, post_process
 from hmt_jax.grasp.targets import draw_grasp_maps
 from hmt_jax.tools.parity import Comparison, Fixture, FixtureError, close, exact
 

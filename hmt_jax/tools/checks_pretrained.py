@@ -6,7 +6,7 @@ real Jacquard views: the ``JacquardDataset`` input ``input/J/image`` (4, H, W) N
 network maps, the post-processed maps, the top-1 grasp, its ``max_iou`` against
 ``input/J/gt_points`` and the success flag; ``param/*`` are the weights and ``meta`` their
 architecture. We import the weights exactly as a weights file is imported
-(``hmt_jax.weights``), run our network on the recorded input and our evaluator on our maps:
+(``hmt_jax.models.weights``), run our network on the recorded input and our evaluator on our maps:
 
 - raw maps to 1e-5 of each map's scale (float32 convolutions in another order: measured
   ~1e-6);
@@ -42,9 +42,9 @@ def _views(fx: Fixture) -> list[str]:
 def check_grconvnet_pretrained(fx: Fixture) -> list[Comparison]:
     from flax import nnx
 
+    from hmt_jax.grasp.decode_reference import detect_grasps, post_process
     from hmt_jax.grasp.match import match_grasps
-    from hmt_jax.grasp.postprocess import detect_grasps, post_process
-    from hmt_jax.weights import WeightsFile, WeightsFileError, grconvnet_from_weights
+    from hmt_jax.models.weights import WeightsFile, WeightsFileError, grconvnet_from_weights
 
     try:
         model, _ = grconvnet_from_weights(WeightsFile(str(fx.path), fx.group("param"), fx.meta))

@@ -1,4 +1,4 @@
-"""Convert a torch GR-ConvNet checkpoint into a weights file (``hmt_jax.weights``).
+"""Convert a torch GR-ConvNet checkpoint into a weights file (``hmt_jax.models.weights``).
 
     python -m hmt_jax.tools.convert_torch epoch_30_iou_0.97 --out grconvnet_cornell.npz \\
         --code-dir ~/src/robotic-grasping
@@ -28,7 +28,7 @@ import sys
 from collections.abc import Mapping
 from pathlib import Path
 
-from hmt_jax.weights import (
+from hmt_jax.models.weights import (
     DEFAULT_DROPOUT,
     GRCONVNET_CLASS,
     WeightsFile,

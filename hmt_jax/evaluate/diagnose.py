@@ -1,7 +1,8 @@
 """Why a trained model fails: failure causes, train vs validation, angle and opening errors.
 
-    python -m hmt_jax.diagnose --workdir runs/synthetic_grasp --figures 8
-    python -m hmt_jax.diagnose --checkpoint runs/x/best --train-examples 0 --out runs/x/diagnosis
+    python -m hmt_jax.evaluate.diagnose --workdir runs/synthetic_grasp --figures 8
+    python -m hmt_jax.evaluate.diagnose --checkpoint runs/x/best --train-examples 0 \\
+        --out runs/x/diagnosis
 
 On one checkpoint (default: the run's ``best``), scores the validation split and the first
 ``--train-examples`` training examples (un-augmented, as evaluation sees them) and writes
@@ -201,8 +202,8 @@ def diagnose_split(
     ``iou_threshold`` (``Config.iou_threshold``, ``iou_mode``: the run's own metric);
     ``target_maps``: also scores the split's own target maps (ranked by quality), per quality
     drawing. -> (summary dict, figure paths)."""
-    from hmt_jax.evaluation import maps_from_prediction, score_predictions
     from hmt_jax.figures import batch_grasp_figure, save_png
+    from hmt_jax.grasp.metric import maps_from_prediction, score_predictions
     from hmt_jax.grasp.targets import training_targets
 
     causes = dict.fromkeys(CAUSES, 0)
@@ -299,10 +300,10 @@ def diagnose(
     docstring. -> the dict written to ``diagnosis.json``."""
     from flax import nnx
 
-    from hmt_jax.checkpoints import load_model
     from hmt_jax.data import make_task
-    from hmt_jax.evaluate_lib import find_checkpoints, run_folder
+    from hmt_jax.evaluate.trained import find_checkpoints, run_folder
     from hmt_jax.figures import save_png
+    from hmt_jax.train.checkpoints import load_model
 
     path = Path(path)
     found = find_checkpoints(path)  # before anything is written: a bad path leaves no folder
@@ -400,4 +401,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(cli.run(main, prog="python -m hmt_jax.diagnose"))
+    sys.exit(cli.run(main, prog="python -m hmt_jax.evaluate.diagnose"))

@@ -136,7 +136,7 @@ def _check_same_network(workdir: Path, saved: dict, config: Config) -> None:
     net_diff = config_differences({f: saved[f] for f in fields}, config, ignore=_not(fields))
     if not net_diff:
         return
-    from hmt_jax.state import parameter_shapes
+    from hmt_jax.train.state import parameter_shapes
 
     try:
         old = config.replace(**{f: saved[f] for f in fields})

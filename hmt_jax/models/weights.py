@@ -11,7 +11,7 @@ writes one from a torch checkpoint. Reading needs numpy only, no torch.
 The one architecture with weights files is GR-ConvNet (the reference's ``grconvnet3``
 ``GenerativeResnet``, our ``hmt_jax.models.grconvnet.GRConvNet``)::
 
-    from hmt_jax.weights import grconvnet_from_weights
+    from hmt_jax.models.weights import grconvnet_from_weights
     model, arch = grconvnet_from_weights("grconvnet3_cornell_rgbd_ch16.npz")  # eval mode
     arch.in_channels, arch.channel_size, arch.dropout                          # 4, 16, 0.1
 
@@ -266,7 +266,7 @@ def weights_config(arch: GRConvNetArch, **overrides):
 
 def load_weights_model(weights: str | Path, model: str = "grconvnet", **overrides):
     """-> (network in eval mode, its run ``Config`` (:func:`weights_config`), architecture)."""
-    from hmt_jax.checkpoints import check_finite_model
+    from hmt_jax.train.checkpoints import check_finite_model
 
     net, arch = model_from_weights(weights, model)
     check_finite_model(net, f"weights file {weights}")

@@ -40,7 +40,7 @@ import math
 
 import numpy as np
 
-from hmt_jax.predict import CameraModel, PixelGrasps, RobotGrasp, square_crop
+from hmt_jax.deploy.predictor import CameraModel, PixelGrasps, RobotGrasp, square_crop
 
 
 @dataclasses.dataclass(frozen=True)
@@ -443,7 +443,7 @@ def pixel_grasp(center, angle: float, length: float, width: float = 20.0, qualit
 
 
 def _to_robot(one: PixelGrasps, depth, camera) -> RobotGrasp:
-    from hmt_jax.predict import GraspPredictor
+    from hmt_jax.deploy.predictor import GraspPredictor
 
     return GraspPredictor.to_robot(one, depth, camera)[0]
 

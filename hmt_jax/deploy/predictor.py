@@ -1,6 +1,6 @@
 """Grasp prediction for a robot: images of any size in, grasps in pixels and metres out.
 
-    from hmt_jax.predict import GraspPredictor, CameraModel
+    from hmt_jax.deploy.predictor import GraspPredictor, CameraModel
     predictor = GraspPredictor.from_export("model.hmt")       # or .from_checkpoint("RUN/best")
     predictor = GraspPredictor.from_onnx("model.onnx")        # onnxruntime, no jax needed
     predictor = GraspPredictor.from_weights("grconvnet3_cornell_rgbd_ch16.npz",
@@ -178,15 +178,15 @@ class GraspPredictor:
 
     @classmethod
     def from_export(cls, path: str | Path) -> GraspPredictor:
-        from hmt_jax.export import load_exported
+        from hmt_jax.deploy.export import load_exported
 
         call, meta = load_exported(path)
         return cls(call, meta)
 
     @classmethod
     def from_onnx(cls, path: str | Path, threads: int | None = None) -> GraspPredictor:
-        """From an ONNX export (``hmt_jax.export_onnx``), run by onnxruntime; no jax needed."""
-        from hmt_jax.export_onnx import load_onnx
+        """From an ONNX export (``deploy.export_onnx``), run by onnxruntime; no jax needed."""
+        from hmt_jax.deploy.export_onnx import load_onnx
 
         call, meta = load_onnx(path, threads=threads)
         if meta["batch"] != 1:
@@ -195,7 +195,7 @@ class GraspPredictor:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, num_grasps: int = 1) -> GraspPredictor:
-        from hmt_jax.checkpoints import load_model
+        from hmt_jax.train.checkpoints import load_model
 
         model, config = load_model(path)
         return cls._from_model(model, config, num_grasps)
@@ -209,7 +209,7 @@ class GraspPredictor:
         num_grasps: int = 1,
         image_size: int = 224,
     ) -> GraspPredictor:
-        """From a pretrained weights file (``hmt_jax.weights``, e.g. the authors' GR-ConvNet
+        """From a pretrained weights file (``hmt_jax.models.weights``, e.g. the authors' GR-ConvNet
         of ``../shared/models``), no run folder needed.
 
         ``width_scale``: the scale the network's width output was trained with, so that
@@ -217,7 +217,7 @@ class GraspPredictor:
         (``clip(width, 0, 112) / 112``); 150 (the default) reproduces the reference's
         post-processing, which overstates their openings by 150 / 112. ``image_size``: the
         network's input side (224, what it was trained at; any multiple of 4 runs)."""
-        from hmt_jax.weights import load_weights_model
+        from hmt_jax.models.weights import load_weights_model
 
         net, config, _ = load_weights_model(
             path, model, width_scale=width_scale, image_size=image_size
@@ -230,7 +230,7 @@ class GraspPredictor:
         ``Config``)."""
         import jax
 
-        from hmt_jax.inference import inference_fn, normalisation_info
+        from hmt_jax.deploy.inference import inference_fn, normalisation_info
 
         rank = config.rank
         fn = jax.jit(inference_fn(net, num_grasps, width_scale=config.width_scale, rank=rank))
@@ -251,7 +251,7 @@ class GraspPredictor:
     def preprocess(self, rgb=None, depth=None, depth_scale: float | None = None):
         """-> (network input (1, S, S, C), (r0, c0, side)) from the full-size images
         (checked by ``check_rgb`` / ``check_depth``)."""
-        from hmt_jax.inference import network_input
+        from hmt_jax.deploy.inference import network_input
 
         ref = rgb if rgb is not None else depth
         if ref is None:

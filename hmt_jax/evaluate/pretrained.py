@@ -34,7 +34,7 @@ from flax import nnx
 from tqdm.auto import tqdm
 
 from hmt_jax.config import WIDTH_SCALE, Config
-from hmt_jax.evaluation import aggregate_folds, evaluate_config, protocol_summary
+from hmt_jax.grasp.metric import aggregate_folds, evaluate_config, protocol_summary
 
 PROTOCOLS = ("default", "reference")
 # One jitted forward for every call: networks of the same architecture share its programs.
@@ -122,8 +122,8 @@ def evaluate_weights(
 
     ``overrides``: Config fields (dataset, dataset_config, manual_dir, data_dir, split,
     num_grasps, iou_mode, width_scale, ...); None values are ignored."""
-    from hmt_jax.evaluate_lib import measure_latency, write_figures
-    from hmt_jax.weights import load_weights_model
+    from hmt_jax.evaluate.trained import measure_latency, write_figures
+    from hmt_jax.models.weights import load_weights_model
 
     if protocol not in PROTOCOLS:
         raise EvaluateWeightsError(f"--protocol {protocol!r}: choose from {PROTOCOLS}")

@@ -1,7 +1,7 @@
 """Grasp-detection evaluation of a model over evaluation batches (the rectangle metric).
 
 The scoring itself, for any predict function and batches (training's validation uses it);
-``hmt_jax.evaluate_lib`` is ``evaluate.py``'s driver around it (checkpoints, reports, figures).
+``hmt_jax.evaluate.trained`` is ``evaluate.py``'s driver around it (checkpoints, reports, figures).
 
 A prediction is correct when one of its top-k grasps (k = 1 by the protocol) has an angle
 within 30 degrees of some ground-truth rectangle and a Jaccard index above 0.25 with it,
@@ -19,8 +19,8 @@ import jax
 import numpy as np
 
 from hmt_jax.config import IOU_THRESHOLD
-from hmt_jax.grasp.match import match_grasps
-from hmt_jax.grasp.postprocess import (
+from hmt_jax.grasp.decode_jax import detect_grasps_exact
+from hmt_jax.grasp.decode_reference import (
     WIDTH_SCALE,
     _smooth,
     candidates,
@@ -28,7 +28,7 @@ from hmt_jax.grasp.postprocess import (
     post_process,
     rerank,
 )
-from hmt_jax.grasp_jax import detect_grasps_exact
+from hmt_jax.grasp.match import match_grasps
 
 
 @dataclasses.dataclass
@@ -78,7 +78,7 @@ def score_predictions(
     """pred (B, H, W, 4), gt_points (B, M, 4, 2), gt_count (B,) -> (success, max_iou, grasps).
 
     ``width_scale``: gripper opening in px = width output x this (the reference's 150);
-    ``rank``: what orders the grasps (``hmt_jax.grasp.postprocess.rerank``; the reference's
+    ``rank``: what orders the grasps (``hmt_jax.grasp.decode_reference.rerank``; the reference's
     "quality")."""
     # Equal to post_process + detect_grasps of the reference, computed without smoothing the
     # whole angle and width maps (docs/evaluation.md, "Fast evaluation").

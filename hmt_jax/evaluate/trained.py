@@ -1,7 +1,7 @@
 """Evaluate trained checkpoints: grasp accuracy per fold and overall, latency, figures.
 
 ``evaluate.py``'s driver: loads the run's checkpoints and data and writes the report; the
-scoring is ``hmt_jax.evaluation``'s.
+scoring is ``hmt_jax.grasp.metric``'s.
 
 ``evaluate(workdir_or_checkpoint, ...)`` is what ``evaluate.py`` calls. A run folder written
 by ``train.py`` holds ``config.json`` and either ``best/`` or ``fold_k/best/`` per fold; each
@@ -21,16 +21,16 @@ import numpy as np
 from flax import nnx
 from tqdm.auto import tqdm
 
-from hmt_jax.checkpoints import load_model
 from hmt_jax.config import Config
-from hmt_jax.evaluation import (
+from hmt_jax.figures import batch_grasp_figure, save_png
+from hmt_jax.files import atomic_write_text
+from hmt_jax.grasp.metric import (
     aggregate_folds,
     evaluate_config,
     maps_from_prediction,
     protocol_summary,
 )
-from hmt_jax.figures import batch_grasp_figure, save_png
-from hmt_jax.files import atomic_write_text
+from hmt_jax.train.checkpoints import load_model
 
 
 def measure_latency(model, config: Config, repeats: int = 20, warmup: int = 3) -> dict:
@@ -58,7 +58,7 @@ def write_figures(model, config, data, n: int, out_dir: Path) -> list[str]:
     for batch in data.eval_batches(pad_to_multiple=config.eval_batch_size):
         pred = np.asarray(fwd(model, batch["image"]))
         q, angle, width = maps_from_prediction(pred, config.width_scale)
-        from hmt_jax.grasp.postprocess import candidates, detect_grasps, peak_quality, rerank
+        from hmt_jax.grasp.decode_reference import candidates, detect_grasps, peak_quality, rerank
 
         # The grasps the score counts: the candidate peaks in the run's order (Config.rank).
         k = candidates(config.rank, config.num_grasps)
@@ -147,9 +147,9 @@ def evaluate(
     out_dir: str | Path | None = None,
 ) -> dict:
     """Scores every fold's best checkpoint under ``path``; writes eval_report.json + figures."""
-    from hmt_jax.checkpoints import checkpoint_step
     from hmt_jax.data import make_task
-    from hmt_jax.workdir import training_holder
+    from hmt_jax.train.checkpoints import checkpoint_step
+    from hmt_jax.train.workdir import training_holder
 
     path = Path(path)
     checkpoints = find_checkpoints(path)

@@ -14,8 +14,8 @@ Tables (labels of ../shared/paper/hmt_grasp_paper.tex, numbered in source order)
 * ``skips``: with and without skip connections x D / RGB / RGB-D (Table IV, ablation_skip).
 * ``modalities``: HMT on D, RGB and RGB-D (the HMT-Grasp rows of Tables I-III).
 * ``baselines``: GG-CNN2, GR-ConvNet and HMT on the same data (Tables II-III).
-* ``sim``: policies x scenarios of the physics benchmark (``hmt_jax.sim.table``, its own
-  options: ``python -m hmt_jax.experiments sim --help``; docs/sim.md).
+* ``sim``: policies x scenarios of the physics benchmark (``sim_tables``, its own options:
+  ``python -m hmt_jax.experiments sim --help``; docs/sim.md).
 
 A run folder is named by what sets it apart (``hmt_small-rgbd``, ``hmt_small-rgb-no_skips``,
 ``grconvnet_224px-d``), so tables sharing a ``--workdir`` share runs: the full HMT on RGB-D
@@ -48,7 +48,7 @@ from hmt_jax.config import (
     add_config_flags,
 )
 from hmt_jax.files import atomic_write_text
-from hmt_jax.workdir import RESUMABLE_CHANGES, config_differences
+from hmt_jax.train.workdir import RESUMABLE_CHANGES, config_differences
 
 # Display order and names of the paper (D, RGB, RGB-D).
 MODALITY_ORDER = ("d", "rgb", "rgbd")
@@ -263,10 +263,10 @@ def run_plan(
     non-finite losses is reported as ``{"error": ...}`` and the others still run.
     ``on_report`` gets the reports so far after each run (to write partial tables).
     """
-    from hmt_jax.train_lib import NonFiniteLossError
+    from hmt_jax.train.trainer import NonFiniteLossError
 
     if runner is None:
-        from hmt_jax.train_lib import train_and_evaluate as runner
+        from hmt_jax.train.trainer import train_and_evaluate as runner
     workdir = Path(workdir)
     check_conflicts(plan, workdir)
     reports: dict[str, dict] = {}
@@ -526,7 +526,7 @@ def parse_args(argv=None):
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["sim"]:  # simulation runs, not training runs: their own table
-        from hmt_jax.sim.table import main as sim_main
+        from hmt_jax.experiments.sim_tables import main as sim_main
 
         return sim_main(argv[1:])
     plan, workdir, dry_run = parse_args(argv)
@@ -545,7 +545,3 @@ def main(argv=None) -> int:
     print(render_markdown(table))
     print(f"tables: {workdir / plan.table}.md, {workdir / plan.table}.json")
     return 0 if all(c["status"] == "done" for c in table["cells"]) else 1
-
-
-if __name__ == "__main__":
-    sys.exit(cli.run(main, prog="python -m hmt_jax.experiments"))

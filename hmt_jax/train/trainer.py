@@ -11,8 +11,8 @@ What a run writes under ``workdir`` (per fold in ``workdir/fold_k`` with cross-v
 Rerunning the same command resumes from the latest checkpoint. Training is deterministic for
 a seed, so a run killed at any point and restarted ends with the parameters an uninterrupted
 run reaches. What guards a run against faults (a second run on the folder, changed settings,
-a failed save, a signal, a damaged checkpoint) is in ``hmt_jax.workdir`` and
-``hmt_jax.checkpoints``; docs/reliability.md lists each fault and what is kept.
+a failed save, a signal, a damaged checkpoint) is in ``hmt_jax.train.workdir`` and
+``hmt_jax.train.checkpoints``; docs/reliability.md lists each fault and what is kept.
 """
 
 from __future__ import annotations
@@ -35,7 +35,12 @@ from flax import nnx
 from tqdm.auto import tqdm
 
 from hmt_jax import parallel
-from hmt_jax.checkpoints import (
+from hmt_jax.cli import RunError
+from hmt_jax.config import Config
+from hmt_jax.files import atomic_write_text
+from hmt_jax.grasp.metric import EvalResult, aggregate_folds, evaluate_config, gather_results
+from hmt_jax.models.loss import grasp_loss_terms, total_loss
+from hmt_jax.train.checkpoints import (
     discard_after,
     finish_saves,
     raise_save_errors,
@@ -47,19 +52,14 @@ from hmt_jax.checkpoints import (
     stop_on_signals,
     stop_training,
 )
-from hmt_jax.cli import RunError
-from hmt_jax.config import Config
-from hmt_jax.evaluation import EvalResult, aggregate_folds, evaluate_config, gather_results
-from hmt_jax.files import atomic_write_text
-from hmt_jax.models.loss import grasp_loss_terms, total_loss
-from hmt_jax.state import (  # noqa: F401  (re-exported: the training API)
+from hmt_jax.train.state import (  # noqa: F401  (re-exported: the training API)
     build_model,
     build_optimizer,
     init_state,
     learning_rate,
     parameter_shapes,
 )
-from hmt_jax.workdir import claim_workdir, truncate_metrics
+from hmt_jax.train.workdir import claim_workdir, truncate_metrics
 
 log = logging.getLogger("hmt_jax.train")
 
@@ -219,13 +219,13 @@ def _setup(config: Config, workdir: Path, data) -> tuple[_Fold, Any]:
     total_steps = steps_per_epoch * config.epochs
     graphdef, state = init_state(config, config.seed, total_steps)
     if config.init_weights:
-        from hmt_jax.weights import init_from_weights
+        from hmt_jax.models.weights import init_from_weights
 
         state = init_from_weights(graphdef, state, config.init_weights)
     primary = jax.process_index() == 0
     if primary:
         remove_unfinished_saves(workdir / "checkpoints", workdir / "best")
-    parallel.barrier("train_lib.cleanup")
+    parallel.barrier("trainer.cleanup")
     latest, best = run_managers(workdir, config.keep_checkpoints)
     fold = _Fold(
         config=config,
@@ -279,7 +279,7 @@ def _restore_or_init(fold: _Fold, state):
         # Hides the events of a run before this one past the resumed step.
         fold.writer = SummaryWriter(str(fold.workdir / "tb"), purge_step=step + 1 if step else None)
     discard_after(step, fold.latest, fold.best)
-    parallel.barrier("train_lib.restored")
+    parallel.barrier("trainer.restored")
     return state, step, train_iter, progress
 
 
@@ -470,7 +470,7 @@ def train_fold(
 
     ``on_step(step, checkpoints)``, if given, is called after each step once its checkpoint
     saves are issued (``checkpoints``: the latest-checkpoint manager; its saves may still be
-    in flight). ``stop`` (``hmt_jax.checkpoints.stop_on_signals``): when set, the run saves
+    in flight). ``stop`` (``hmt_jax.train.checkpoints.stop_on_signals``): when set, the run saves
     and raises ``TrainingInterrupted`` after the step. ``on_restored()``, if given, is
     called once the run's state is restored (or freshly initialised), before the first step.
     """
@@ -508,12 +508,12 @@ def train_and_evaluate(
 
     Holds ``workdir`` for the run: another process training there, or a run there of other
     settings (unless ``allow_changed_config``), is refused before anything is built
-    (``hmt_jax.workdir``). SIGINT / SIGTERM stop the run after the current step with a
+    (``hmt_jax.train.workdir``). SIGINT / SIGTERM stop the run after the current step with a
     checkpoint (``TrainingInterrupted``). ``on_step``: see ``train_fold``.
     """
     parallel.maybe_initialize_distributed()
     if config.init_weights:  # the file's channel size and dropout, before comparing settings
-        from hmt_jax.weights import resolve_init_weights
+        from hmt_jax.models.weights import resolve_init_weights
 
         config = resolve_init_weights(config)
     with (

@@ -1,7 +1,7 @@
 """In-graph (JAX) post-processing and peak detection, for exported inference functions.
 
-``hmt_jax.grasp.postprocess`` is the numpy evaluator, equal to GR-ConvNet's reference; these
-are its JAX twins so that an exported artifact (``hmt_jax.export``) returns grasps with no
+``hmt_jax.grasp.decode_reference`` is the numpy evaluator, equal to GR-ConvNet's reference; these
+are its JAX twins so that an exported artifact (``hmt_jax.deploy.export``) returns grasps with no
 numpy/scipy step on the robot. Everything is jit-able with a symbolic batch dimension.
 
 - ``post_process`` smooths with explicit float32 taps in scipy's own symmetric order
@@ -27,7 +27,7 @@ scipy's, are in docs/evaluation.md, "In-graph post-processing (exports)" (measur
 come from the numpy evaluator or ``detect_grasps_exact``.
 
 ``detect_grasps_exact`` is the fast evaluator: the float32 q from here plus
-``hmt_jax.grasp.fast``'s certification gives the reference's peaks provably exactly.
+``hmt_jax.grasp.decode_fast``'s certification gives the reference's peaks provably exactly.
 """
 
 from __future__ import annotations
@@ -36,8 +36,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hmt_jax.grasp import fast
-from hmt_jax.grasp.postprocess import MIN_DISTANCE, THRESHOLD_ABS, WIDTH_SCALE, gaussian_weights
+from hmt_jax.grasp import decode_fast
+from hmt_jax.grasp.decode_reference import (
+    MIN_DISTANCE,
+    THRESHOLD_ABS,
+    WIDTH_SCALE,
+    gaussian_weights,
+)
 
 # |q_float32 - q_scipy| <= QUALITY_EPS_SCALE * max|pos| per image, for the sigma-2 filter of
 # ``gaussian_filter``, in any summation order, with or without FMA: a pass rounds each of its 9
@@ -257,7 +262,7 @@ def grasp_corners(grasps: jax.Array) -> jax.Array:
     return jnp.stack([jnp.stack(p, -1) for p in pts], -2)
 
 
-# --- the fast evaluator: float32 q here, certified and made exact by hmt_jax.grasp.fast -------
+# --- the fast evaluator: float32 q here, certified and made exact by grasp.decode_fast -----------
 
 
 @jax.jit
@@ -267,7 +272,7 @@ def quality_candidates(pos: jax.Array):
     ``|q - q_scipy| <= eps`` per image, and ``maybe`` holds every pixel that can be a
     ``peak_local_max`` candidate of q_scipy: within 4 eps of its 3x3 neighbourhood's maximum
     (a candidate is the maximum of its 41x41 window, so of its 3x3 one), above threshold - 2
-    eps, outside the border. ``hmt_jax.grasp.fast.certified_peaks`` decides the rest.
+    eps, outside the border. ``hmt_jax.grasp.decode_fast.certified_peaks`` decides the rest.
     """
     pos = pos.astype(jnp.float32)
     q = gaussian_filter(pos, 2.0)
@@ -299,10 +304,10 @@ def detect_grasps_exact(
 
     q in float32 by :func:`quality_candidates`; peaks certified against its error bound and
     recomputed with scipy for the rare images a float32 q cannot decide; angle and width
-    computed exactly at the peaks only (``hmt_jax.grasp.fast``). ``stats`` (a dict, optional)
+    computed exactly at the peaks only (``hmt_jax.grasp.decode_fast``). ``stats`` (a dict, optional)
     receives the counts of images decided by the bound and recomputed.
     """
-    return fast.detect_grasps_raw(
+    return decode_fast.detect_grasps_raw(
         raw, num_peaks, approx=_approx_quality, stats=stats, width_scale=width_scale
     )
 

@@ -18,7 +18,7 @@ seconds of scipy time, while the answer depends on a few pixels per image. Here:
   The peaks are therefore exactly the reference's, whatever the approximation, as long as the
   bound holds; it is checked at every returned peak.
 
-``hmt_jax.grasp_jax.detect_grasps_exact`` supplies the approximate q (float32 XLA filtering);
+``hmt_jax.grasp.decode_jax.detect_grasps_exact`` supplies the approximate q (float32 XLA filtering);
 :func:`detect_grasps_raw` without ``approx`` uses scipy's q and numpy only.
 """
 
@@ -30,7 +30,7 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 from scipy import ndimage
 
-from hmt_jax.grasp.postprocess import (
+from hmt_jax.grasp.decode_reference import (
     MIN_DISTANCE,
     THRESHOLD_ABS,
     WIDTH_SCALE,
@@ -242,7 +242,7 @@ def detect_grasps_raw(
     if raw.ndim != 4 or raw.shape[1] != 4:
         raise ValueError(f"raw must have shape (N, 4, H, W), got {raw.shape}")
     if raw.dtype == np.float64:  # post_process keeps float64 maps in float64: no shortcut
-        from hmt_jax.grasp.postprocess import detect_grasps, post_process
+        from hmt_jax.grasp.decode_reference import detect_grasps, post_process
 
         return detect_grasps(*post_process(raw, width_scale), num_peaks)
     raw = raw.astype(np.float32, copy=False)

@@ -1,9 +1,9 @@
 """ONNX export of the inference function (jax2onnx), and a runner that needs only onnxruntime.
 
-    python -m hmt_jax.export --checkpoint runs/synthetic_grasp/best --out model.onnx
+    python -m hmt_jax.deploy.export --checkpoint runs/synthetic_grasp/best --out model.onnx
 
-The ``.onnx`` file holds the same program (``hmt_jax.inference``) as the ``.hmt`` export
-(``hmt_jax.export``)::
+The ``.onnx`` file holds the same program (``hmt_jax.deploy.inference``) as the ``.hmt`` export
+(``hmt_jax.deploy.export``)::
 
     image (batch, S, S, C) float32, already normalised
       -> q, angle, width (batch, S, S) smoothed maps, grasps (batch, k, 5) NaN-padded,
@@ -16,7 +16,7 @@ normalisation, top-k) as JSON in the model's ``metadata_props["hmt_meta"]``.
 What jax2onnx 0.17.1 does not convert as it stands, and what is done about it (docs/deploy.md,
 "## ONNX", has the error texts):
 
-- ``jnp.pad(mode="edge")`` (the Gaussian smoothing in ``grasp_jax``): JAX builds it from
+- ``jnp.pad(mode="edge")`` (the Gaussian smoothing in ``grasp.decode_jax``): JAX builds it from
   zero-size pieces when an axis has no padding, and jax2onnx emits ``Reshape`` to a shape with
   a 0 without ``allowzero``, which ONNX reads as "copy that dimension": wrong values or a
   rejected graph. During conversion only, :func:`edge_pad` (the same values, built from the
@@ -44,8 +44,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hmt_jax.deploy.inference import inference_fn, model_meta
 from hmt_jax.files import atomic_write_bytes
-from hmt_jax.inference import inference_fn, model_meta
 
 OUTPUTS = ("q", "angle", "width", "grasps", "corners")
 META_KEY = "hmt_meta"

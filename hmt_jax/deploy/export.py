@@ -1,12 +1,12 @@
 """Export a trained model as a self-contained ``jax.export`` artifact (or ONNX).
 
-    python -m hmt_jax.export --checkpoint runs/synthetic_grasp/best --out model.hmt
-    python -m hmt_jax.export --checkpoint runs/synthetic_grasp/best --out model.onnx
-    python -m hmt_jax.export --weights grconvnet3_cornell_rgbd_ch16.npz --width-scale 112 \
+    python -m hmt_jax.deploy.export --checkpoint runs/synthetic_grasp/best --out model.hmt
+    python -m hmt_jax.deploy.export --checkpoint runs/synthetic_grasp/best --out model.onnx
+    python -m hmt_jax.deploy.export --weights grconvnet3_cornell_rgbd_ch16.npz --width-scale 112 \
         --out grconvnet_cornell.hmt
 
 The format follows the suffix of ``--out`` (``.onnx``: ONNX through jax2onnx, see
-``hmt_jax.export_onnx``; anything else: ``.hmt``), or ``--format``.
+``hmt_jax.deploy.export_onnx``; anything else: ``.hmt``), or ``--format``.
 
 The ``.hmt`` file is a zip of ``meta.json`` (input size, modality, channel order,
 normalisation, top-k) and ``model.jaxexport``: the serialized StableHLO of
@@ -36,10 +36,10 @@ import numpy as np
 
 from hmt_jax import cli
 from hmt_jax.config import RANKINGS
-from hmt_jax.files import atomic_output
 
 # Re-exported: the traced function and its meta, shared with the ONNX export.
-from hmt_jax.inference import FORMAT_VERSION, inference_fn, model_meta, normalisation_info
+from hmt_jax.deploy.inference import FORMAT_VERSION, inference_fn, model_meta, normalisation_info
+from hmt_jax.files import atomic_output
 
 # What jax.export lowers for; it records any other name (e.g. a misspelt "tpuu") unchecked.
 PLATFORMS = ("cpu", "cuda", "rocm", "tpu")
@@ -100,8 +100,8 @@ def export_model(
     ``platforms`` must be ``("cpu",)``, and the loading process builds the kernel with its
     C++ compiler (``load_exported`` does).
     """
-    from hmt_jax.checkpoints import check_finite_model
     from hmt_jax.ops import IMPLS
+    from hmt_jax.train.checkpoints import check_finite_model
 
     check_finite_model(model, f"cannot export {out}: the model")
     platforms = check_platforms(platforms)
@@ -224,7 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", help="checkpoint folder, e.g. RUN/best")
-    src.add_argument("--weights", help="a pretrained weights file (.npz, hmt_jax.weights)")
+    src.add_argument("--weights", help="a pretrained weights file (.npz, hmt_jax.models.weights)")
     p.add_argument("--model", default="grconvnet", help="--weights: the network it holds")
     p.add_argument(
         "--width-scale",
@@ -262,10 +262,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _load(p: argparse.ArgumentParser, args):
     """(model, config) from --weights or --checkpoint, with --width-scale and --rank applied."""
-    from hmt_jax.checkpoints import load_model
+    from hmt_jax.train.checkpoints import load_model
 
     if args.weights:
-        from hmt_jax.weights import WeightsFileError, load_weights_model
+        from hmt_jax.models.weights import WeightsFileError, load_weights_model
 
         try:
             model, config, _ = load_weights_model(
@@ -287,7 +287,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     fmt = args.format or ("onnx" if Path(args.out).suffix.lower() == ".onnx" else "hmt")
     # Before the model is loaded: a bad value fails in a second, not after the restore.
-    from hmt_jax.grasp.postprocess import candidates
+    from hmt_jax.grasp.decode_reference import candidates
 
     candidates("quality", args.num_grasps)
     if args.batch < 1:
@@ -299,7 +299,7 @@ def main(argv=None) -> int:
         raise ValueError("--platforms applies to .hmt exports, not onnx")
     model, config = _load(p, args)
     if fmt == "onnx":
-        from hmt_jax.export_onnx import DEFAULT_SCAN_IMPL, export_onnx
+        from hmt_jax.deploy.export_onnx import DEFAULT_SCAN_IMPL, export_onnx
 
         scan_impl = args.scan_impl or DEFAULT_SCAN_IMPL
         out = export_onnx(
@@ -321,7 +321,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(cli.run(main, prog="python -m hmt_jax.export"))
+    sys.exit(cli.run(main, prog="python -m hmt_jax.deploy.export"))
 
 
 __all__ = [

@@ -90,7 +90,7 @@ def gaussian_weights(sigma: float, truncate: float = 4.0) -> np.ndarray:
     """scipy's 1-D gaussian kernel (2r+1,) float64, r = int(truncate * sigma + 0.5), sum 1.
 
     The same float64 values ``scipy.ndimage.gaussian_filter1d`` builds (tested), for the
-    twins that replay its arithmetic (``hmt_jax.grasp.fast``, ``hmt_jax.grasp_jax``).
+    twins that replay its arithmetic (``hmt_jax.grasp.decode_fast``, ``hmt_jax.grasp.decode_jax``).
     """
     radius = int(truncate * sigma + 0.5)
     x = np.arange(-radius, radius + 1)

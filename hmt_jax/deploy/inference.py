@@ -3,9 +3,9 @@
 ``network_input`` makes the network's input from images (the normalisation the exports'
 meta describe, ``normalisation_info``; training, evaluation and the predictor share it).
 ``inference_fn(model)`` is image -> {"q", "angle", "width", "grasps", "corners"} (network,
-then ``hmt_jax.grasp_jax``'s post-processing and top-k), traced by the ``.hmt`` export
-(``hmt_jax.export``), the ONNX export (``hmt_jax.export_onnx``) and
-``hmt_jax.predict.GraspPredictor``. ``model_meta`` is the part of the exports' meta they
+then ``hmt_jax.grasp.decode_jax``'s post-processing and top-k), traced by the ``.hmt`` export
+(``hmt_jax.deploy.export``), the ONNX export (``hmt_jax.deploy.export_onnx``) and
+``hmt_jax.deploy.predictor.GraspPredictor``. ``model_meta`` is the part of the exports' meta they
 share. Both export modules import it (and not each other); flax and the post-processing are
 imported only when ``inference_fn`` is called, so importing this costs numpy only.
 """
@@ -67,16 +67,16 @@ def inference_fn(
 
     ``width_scale``: the factor the network's width output is multiplied by to give the
     opening in px (``Config.width_scale``: the scale it was trained with). ``rank``: what
-    orders the grasps (``Config.rank``; ``hmt_jax.grasp.postprocess.rerank``).
+    orders the grasps (``Config.rank``; ``hmt_jax.grasp.decode_reference.rerank``).
 
     ``scan_impl`` (a ``hmt_jax.ops.IMPLS`` name) replaces the model's selective-scan
     implementation in the traced copy only; every impl computes the same recurrence, and the
-    ONNX export needs one that converts (``hmt_jax.export_onnx``).
+    ONNX export needs one that converts (``hmt_jax.deploy.export_onnx``).
     """
     from flax import nnx
 
-    from hmt_jax import grasp_jax
-    from hmt_jax.grasp.postprocess import candidates, peak_quality, rerank
+    from hmt_jax.grasp import decode_jax
+    from hmt_jax.grasp.decode_reference import candidates, peak_quality, rerank
 
     k = candidates(rank, num_grasps)  # a bad name fails here, not at the first trace
     graphdef, state = nnx.split(model)
@@ -88,8 +88,8 @@ def inference_fn(
                 if hasattr(module, "scan_impl"):
                     module.scan_impl = scan_impl
         pred = m(image)  # (B, S, S, 4)
-        q, angle, width = grasp_jax.post_process(pred, width_scale)
-        grasps = grasp_jax.detect_grasps(q, angle, width, num_peaks=k)  # (B, k, 5)
+        q, angle, width = decode_jax.post_process(pred, width_scale)
+        grasps = decode_jax.detect_grasps(q, angle, width, num_peaks=k)  # (B, k, 5)
         if rank != "quality":
             grasps = rerank(grasps, peak_quality(q, grasps), rank, num_grasps, width_scale)
         return {
@@ -97,7 +97,7 @@ def inference_fn(
             "angle": angle,
             "width": width,
             "grasps": grasps,
-            "corners": grasp_jax.grasp_corners(grasps),
+            "corners": decode_jax.grasp_corners(grasps),
         }
 
     return infer

@@ -8,7 +8,7 @@ each process of a multi-host run resumes its own shard. Orbax's multi-host rules
 process calls every save and restore; replicated arrays and JSON are written once.
 ``load_model`` rebuilds a network from a checkpoint for evaluation, export and prediction.
 
-The training loop (``hmt_jax.train_lib.train_fold``) saves with orbax in the background. This
+The training loop (``hmt_jax.train.trainer.train_fold``) saves with orbax in the background. This
 module is what keeps that safe:
 
 * ``remove_unfinished_saves``: a save cut short (the process was killed while writing) leaves
@@ -290,7 +290,7 @@ def load_model(checkpoint: str | Path, config=None, step: int | None = None):
     from flax import nnx
 
     from hmt_jax.config import Config
-    from hmt_jax.state import init_state
+    from hmt_jax.train.state import init_state
 
     manager, step = _locate(Path(checkpoint).absolute(), step)
     manager_dir = Path(manager.directory)
@@ -342,7 +342,7 @@ def _network_differences(manager, step: int, config) -> list[str]:
     ``config`` differ; empty if unknown."""
     import orbax.checkpoint as ocp
 
-    from hmt_jax.workdir import config_differences
+    from hmt_jax.train.workdir import config_differences
 
     try:
         meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
