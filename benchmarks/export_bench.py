@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
 
-    config = Config(preset=args.preset)
+    config = Config.create(preset=args.preset)
     model = build_model(config, rngs=nnx.Rngs(0))
     model.eval()
     x = np.asarray(jax.random.normal(jax.random.key(0), (1, *model.config.input_shape)))

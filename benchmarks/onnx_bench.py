@@ -42,7 +42,7 @@ def benchmark(
     from hmt_jax.tools.machine import cpu_model
     from hmt_jax.train.trainer import build_model
 
-    config = Config(preset=preset)
+    config = Config.create(preset=preset)
     model = build_model(config, rngs=nnx.Rngs(0))
     model.eval()
     x = np.asarray(jax.random.normal(jax.random.key(0), (1, *model.config.input_shape)))

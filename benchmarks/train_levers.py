@@ -92,7 +92,7 @@ LEVERS: dict[str, dict] = {
 def lever_config(name: str, seed: int) -> Config:
     if name not in LEVERS:
         raise ValueError(f"--levers {name!r}: choose from {sorted(LEVERS)}")
-    return Config(**{**BASE, **LEVERS[name], "seed": seed})
+    return Config.create(**{**BASE, **LEVERS[name], "seed": seed})
 
 
 def check_reusable(run_dir: Path, config: Config) -> None:

@@ -1,9 +1,8 @@
 """The one configuration object of a training / evaluation run, with per-dataset presets.
 
 Run the embedded default (procedural RGB-D scenes, ``small`` model with ``EMBEDDED_HMT``'s
-cheaper SSM, grasps ordered by quality x slack; no download; 91.5% validation grasp
-accuracy, 83.0% and 87.5% with ``--seed`` 1 and 2, 11-14 minutes on a 2-core CPU:
-docs/results.md)::
+cheaper SSM, grasps ordered by quality x slack; no download; within 15 minutes on a 2-core
+CPU; what it reaches: docs/results.md)::
 
     python train.py
 
@@ -16,10 +15,12 @@ In code::
     from hmt_jax.config import Config
     from hmt_jax.train.trainer import train_and_evaluate
     cfg = Config.for_dataset("jacquard", manual_dir="...", preset="paper")
+    cfg.optim.lr, cfg.model.name, cfg.data.split, cfg.eval.rank   # the four parts
     report = train_and_evaluate(cfg, "runs/jacquard")
 
 ``Config.for_dataset`` applies the paper's optimiser settings for the dataset
-(``DATASET_DEFAULTS``), then any override; every field can be overridden.
+(``DATASET_DEFAULTS``), then any override, by the flags' flat names (``lr=...``); every
+setting can be overridden.
 """
 
 from __future__ import annotations
@@ -65,8 +66,6 @@ DATASET_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 EMBEDDED_DATASETS = ("synthetic_grasp", "sim_grasp")
 
-# HMT's SSM sizes in Config (None: the preset's); they apply to --model hmt only.
-SSM_FIELDS = ("d_state", "ssm_expand")
 # The embedded default's network on top of the small preset: a cheaper SSM (state size 4
 # instead of 16, inner width 1x instead of 2x) makes a train step 40% cheaper, spent on more
 # steps in the 15-minute budget (docs/results.md, "Training levers"). Applied by for_dataset
@@ -96,32 +95,13 @@ QUALITY_TARGETS = ("binary", "opening")
 RANKINGS = ("quality", "slack")
 # The network's width output is the gripper opening / WIDTH_SCALE px (targets clip the opening
 # to [0, WIDTH_SCALE] first): 150, as the reference's post-processing (its released GR-ConvNets
-# trained with 112). The default of Config.width_scale and of every width_scale argument.
+# trained with 112). The default of Config.data.width_scale and of every width_scale argument.
 WIDTH_SCALE = 150.0
 # The rectangle metric (Jiang et al. 2011; GR-ConvNet's evaluation): a grasp is correct when its
 # angle is within ANGLE_THRESHOLD rad of a ground-truth rectangle's and their Jaccard index is
-# above IOU_THRESHOLD. The defaults of Config.iou_threshold and of every threshold argument.
+# above IOU_THRESHOLD. The defaults of Config.eval.iou_threshold and of every threshold argument.
 ANGLE_THRESHOLD = math.pi / 6
 IOU_THRESHOLD = 0.25
-# Config fields passed to HMTConfig unchanged (train.py: --no-cnn, --no-transformer, ...).
-ABLATIONS = ("use_cnn", "use_transformer", "use_mamba", "use_skips")
-
-
-# The Config fields that shape the network: a checkpoint's own, whatever config evaluates it.
-NETWORK_FIELDS = (
-    "model",
-    "preset",
-    "modality",
-    "image_size",
-    "use_cnn",
-    "use_transformer",
-    "use_mamba",
-    "use_skips",
-    "d_state",
-    "ssm_expand",
-    "channel_size",
-    "dropout",
-)
 
 
 def _flag(field: str) -> str:
@@ -202,7 +182,12 @@ def add_config_flags(parser, fields, help: dict[str, str] | None = None) -> None
     (``help`` overrides it per field). The flags default to None (not given: the dataset's
     default, ``Config.for_dataset``); a True-by-default bool ``use_<part>`` becomes
     ``--no-<part>``, and the zoom pair ``--zoom LO HI``."""
-    types = {f.name: f.type for f in dataclasses.fields(Config)}
+    types = {
+        flat: next(
+            f.type for f in dataclasses.fields(PARTS[part] if part else Config) if f.name == attr
+        )
+        for flat, (part, attr) in FIELDS.items()
+    }
     for name in fields:
         if name not in types:
             raise ValueError(f"add_config_flags: {name!r} is not a Config field")
@@ -236,22 +221,36 @@ AT_LEAST = {
     "keep_checkpoints": 1,
     "max_consecutive_nonfinite": 1,
     "image_size": 1,
+    "d_state": 1,
+    "ssm_expand": 1,
 }
 
 
+def _field(default, *, only: str | None = None, resumable: bool = False):
+    """A part's field. ``only``: the one network it applies to (a flag given with another
+    ``--model`` is refused); ``resumable``: a change that alters how a run is carried out,
+    not what it computes (where data lives, how it is read, how often checkpoints are kept,
+    the evaluation batch, which fold of the same protocol a command trains), so a run may
+    resume with it changed."""
+    return dataclasses.field(default=default, metadata={"only": only, "resumable": resumable})
+
+
 @dataclasses.dataclass(frozen=True)
-class Config:
-    # Data.
+class DataConfig:
+    """What the network learns from and is scored on: the dataset, its split, the training
+    augmentation and the targets drawn from its grasps."""
+
     dataset: str = "synthetic_grasp"
     dataset_config: str | None = None  # TFDS builder config, e.g. jacquard "stereo".
-    data_dir: str | None = None  # where built TFDS datasets live (default: workdir/../tfds)
-    manual_dir: str | None = None  # the downloaded raw dataset (Cornell, Jacquard, OCID).
-    modality: str = "rgbd"
+    # where built TFDS datasets live (default: workdir/../tfds)
+    data_dir: str | None = _field(None, resumable=True)
+    # the downloaded raw dataset (Cornell, Jacquard, OCID)
+    manual_dir: str | None = _field(None, resumable=True)
     split: str = "image"
     folds: int = 1  # >1: k-fold cross-validation.
-    fold: int | None = None  # with folds > 1: one fold only; None runs every fold.
+    # with folds > 1: one fold only; None runs every fold.
+    fold: int | None = _field(None, resumable=True)
     val_fraction: float = 0.1  # with folds == 1.
-    image_size: int | None = None  # network input side; None: the preset's (tiny 64, else 224)
     # Training zoom range (hmt_jax.data.transforms.Protocol.zoom); None: the protocol's own
     # (U[0.5, 1], the reference loaders'). (1, 1): no zoom, the evaluation's scale.
     zoom: tuple[float, float] | None = None
@@ -259,29 +258,95 @@ class Config:
     # (hmt_jax.data.synthetic.SceneSource), instead of the built training split; validation
     # stays the built split's.
     train_scenes: int = 0
-    num_workers: int = 0  # grain worker processes (0: in the main process).
-    # Model.
-    model: str = "hmt"
+    num_workers: int = _field(0, resumable=True)  # grain worker processes (0: in-process).
+    # The quality target on a grasp's pixels: "binary" (1, the paper protocols') or "opening"
+    # (1 - opening / width_scale; hmt_jax.grasp.targets).
+    quality_target: str = "binary"
+    # The network's width output is opening / width_scale px (see WIDTH_SCALE): the targets
+    # are drawn with it and the predictions decoded with it.
+    width_scale: float = WIDTH_SCALE
+
+    def __post_init__(self):
+        if self.zoom is not None:
+            zoom = tuple(float(z) for z in self.zoom)
+            if len(zoom) != 2 or not 0.0 < zoom[0] <= zoom[1] <= 1.0:
+                raise ValueError(f"--zoom {self.zoom!r}: two values lo hi with 0 < lo <= hi <= 1")
+            object.__setattr__(self, "zoom", zoom)
+        _check_part(self)
+        if self.train_scenes and self.dataset != "synthetic_grasp":
+            raise ValueError(
+                f"--train-scenes {self.train_scenes}: fresh scenes exist only for "
+                f"synthetic_grasp, not {self.dataset}"
+            )
+        if self.fold is not None and not 0 <= self.fold < self.folds:
+            raise ValueError(
+                f"--fold {self.fold}: must be in [0, {self.folds}) for --folds {self.folds}"
+            )
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f"--val-fraction {self.val_fraction}: must be in (0, 1)")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """The network: which one (``name``, the ``--model`` flag), its input, size and ablations.
+    Every field but ``scan_impl`` (how the scan is computed, not what) is the checkpoint's
+    own when it is loaded; ``HMTConfig.from_config`` makes the HMT's own config from it."""
+
+    name: str = "hmt"
     preset: str = "small"
+    modality: str = "rgbd"
+    image_size: int | None = None  # network input side; None: the preset's (tiny 64, else 224)
     scan_impl: str = "auto"
-    # HMT ablations (the paper's skip-connection and component tables; --model hmt only):
-    # False removes that encoder branch / the decoder's skip connections (HMTConfig).
-    use_cnn: bool = True
-    use_transformer: bool = True
-    use_mamba: bool = True
-    use_skips: bool = True
+    # HMT ablations (the paper's skip-connection and component tables): False removes that
+    # encoder branch / the decoder's skip connections (HMTConfig).
+    use_cnn: bool = _field(True, only="hmt")
+    use_transformer: bool = _field(True, only="hmt")
+    use_mamba: bool = _field(True, only="hmt")
+    use_skips: bool = _field(True, only="hmt")
     # HMT's SSM state size per channel and the VSS blocks' inner width factor (None: the
     # preset's, 16 and 2 for paper and small): what the embedded default's 15-minute budget
     # buys (docs/results.md, "Training levers").
-    d_state: int | None = None
-    ssm_expand: int | None = None
-    # GR-ConvNet (--model grconvnet only): width and head dropout (None: 32 and 0.1), and a
-    # weights file (hmt_jax.models.weights) to start training from; train_and_evaluate fills the
-    # first two from the file.
-    channel_size: int | None = None
-    dropout: float | None = None
-    init_weights: str | None = None
-    # Optimisation.
+    d_state: int | None = _field(None, only="hmt")
+    ssm_expand: int | None = _field(None, only="hmt")
+    # GR-ConvNet: width and head dropout (None: 32 and 0.1, or a weights file's).
+    channel_size: int | None = _field(None, only="grconvnet")
+    dropout: float | None = _field(None, only="grconvnet")
+
+    def __post_init__(self):
+        if self.image_size is None:
+            object.__setattr__(self, "image_size", PRESET_IMAGE_SIZE.get(self.preset, 224))
+        if self.name != "hmt":
+            # HMT's SSM sizes do not apply: dropped, so that the embedded default's config can
+            # become a baseline's (experiments, replace(model=...)); a flag given with another
+            # --model is refused by for_dataset
+            for f in SSM_FIELDS:
+                object.__setattr__(self, f, None)
+        _check_part(self)
+        if not (self.use_cnn or self.use_transformer or self.use_mamba):
+            raise ValueError("--no-cnn --no-transformer --no-mamba: keep at least one branch")
+        ablated = [f for f in ABLATIONS if not getattr(self, f)]
+        given = [
+            f.name
+            for f in dataclasses.fields(self)
+            if f.metadata.get("only") == "grconvnet" and getattr(self, f.name) is not None
+        ]
+        if ablated and self.name != "hmt":
+            flags = " ".join(f"--no-{f.removeprefix('use_')}" for f in ablated)
+            raise ValueError(f"{flags}: ablations apply to --model hmt only, not {self.name!r}")
+        if given and self.name != "grconvnet":
+            flags = " ".join(_flag(f) for f in given)
+            raise ValueError(f"{flags}: apply to --model grconvnet only, not {self.name!r}")
+
+    @property
+    def in_channels(self) -> int:
+        return MODALITY_CHANNELS[self.modality]
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    """How the network is trained: budget, optimiser, loss, where it starts and how the run
+    keeps its checkpoints."""
+
     epochs: int = 6
     batch_size: int = 8
     lr: float = 1e-3
@@ -293,119 +358,143 @@ class Config:
     # Multiplies the width map's loss terms ("width" and, with --loss positive, "width_pos");
     # 1: the paper's equal weights (hmt_jax.models.loss).
     width_weight: float = 1.0
-    # The quality target on a grasp's pixels: "binary" (1, the paper protocols') or "opening"
-    # (1 - opening / width_scale, the embedded default's; hmt_jax.grasp.targets).
-    quality_target: str = "binary"
-    seed: int = 0
+    # GR-ConvNet: a weights file (hmt_jax.models.weights) to start training from;
+    # train_and_evaluate fills channel_size and dropout from it.
+    init_weights: str | None = _field(None, only="grconvnet")
     max_steps_per_epoch: int | None = None  # truncate epochs (quick checks and tests).
     max_consecutive_nonfinite: int = 20  # this many skipped steps in a row stop the run.
-    # Evaluation.
-    eval_batch_size: int = 8
+    # 0: at the end of every epoch only.
+    checkpoint_every_steps: int = _field(0, resumable=True)
+    keep_checkpoints: int = _field(3, resumable=True)
+
+    def __post_init__(self):
+        _check_part(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """How predictions are scored: the rectangle metric and the grasps' order."""
+
+    eval_batch_size: int = _field(8, resumable=True)
     num_grasps: int = 1  # top-k predicted grasps per image (top-1 is the protocol).
     iou_mode: str = "raster"
     iou_threshold: float = IOU_THRESHOLD
-    # The network's width output is opening / width_scale px (see WIDTH_SCALE).
-    width_scale: float = WIDTH_SCALE
     # What orders the top-k grasps: "quality" (the paper protocols', GR-ConvNet's) or "slack"
     # (ours, the embedded default's: the best quality peaks reordered by quality x (1 -
-    # opening / width_scale); hmt_jax.grasp.decode_reference). Validation, evaluate.py, the exports
-    # and the predictor all rank alike.
+    # opening / width_scale); hmt_jax.grasp.decode_reference). Validation, evaluate.py, the
+    # exports and the predictor all rank alike.
     rank: str = "quality"
-    # Checkpoints.
-    checkpoint_every_steps: int = 0  # 0: at the end of every epoch only.
-    keep_checkpoints: int = 3
 
     def __post_init__(self):
-        if self.image_size is None:
-            object.__setattr__(self, "image_size", PRESET_IMAGE_SIZE.get(self.preset, 224))
-        self._check_finite()
-        self._check_choices()
-        self._check_ranges()
-        self._check_network()
-        self._check_data()
-
-    def _check_finite(self):
-        # NaN passes every comparison below unnoticed (and trains a NaN model).
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, float) and not math.isfinite(value):
-                raise ValueError(f"{_flag(f.name)} {value}: must be a finite number")
-
-    def _check_choices(self):
-        for name, allowed in CHOICES.items():
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{_flag(name)} {getattr(self, name)!r}: choose from {allowed}")
-
-    def _check_network(self):
-        """The fields that shape the network apply to the network they belong to."""
-        ablated = [name for name in ABLATIONS if not getattr(self, name)]
-        if ablated and self.model != "hmt":
-            flags = " ".join(f"--no-{name[4:]}" for name in ablated)
-            raise ValueError(f"{flags}: ablations apply to --model hmt only, not {self.model!r}")
-        if not (self.use_cnn or self.use_transformer or self.use_mamba):
-            raise ValueError("--no-cnn --no-transformer --no-mamba: keep at least one branch")
-        for f in SSM_FIELDS:
-            value = getattr(self, f)
-            if value is not None and self.model != "hmt":
-                # HMT's sizes do not apply: dropped, so that the embedded default's config
-                # can become a baseline's (experiments, replace(model=...)); a flag given
-                # with another --model is refused by for_dataset
-                object.__setattr__(self, f, None)
-            elif value is not None and value < 1:
-                raise ValueError(f"{_flag(f)} {value}: must be >= 1")
-        gr = [
-            f for f in ("channel_size", "dropout", "init_weights") if getattr(self, f) is not None
-        ]
-        if gr and self.model != "grconvnet":
-            flags = " ".join(_flag(f) for f in gr)
-            raise ValueError(f"{flags}: apply to --model grconvnet only, not {self.model!r}")
-
-    def _check_data(self):
-        if self.zoom is not None:
-            zoom = tuple(float(z) for z in self.zoom)
-            if len(zoom) != 2 or not 0.0 < zoom[0] <= zoom[1] <= 1.0:
-                raise ValueError(f"--zoom {self.zoom!r}: two values lo hi with 0 < lo <= hi <= 1")
-            object.__setattr__(self, "zoom", zoom)
-        if self.train_scenes and self.dataset != "synthetic_grasp":
-            raise ValueError(
-                f"--train-scenes {self.train_scenes}: fresh scenes exist only for "
-                f"synthetic_grasp, not {self.dataset}"
-            )
-        if self.fold is not None and not 0 <= self.fold < self.folds:
-            raise ValueError(
-                f"--fold {self.fold}: must be in [0, {self.folds}) for --folds {self.folds}"
-            )
-
-    def _check_ranges(self):
-        for name, low in AT_LEAST.items():
-            value = getattr(self, name)
-            if value is not None and value < low:
-                hint = " (0: full epochs)" if name == "max_steps_per_epoch" else ""
-                raise ValueError(f"{_flag(name)} {value}: must be >= {low}{hint}")
-        for name in ("width_scale", "lr", "width_weight"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{_flag(name)} {getattr(self, name)}: must be > 0")
-        if not 0.0 < self.val_fraction < 1.0:
-            raise ValueError(f"--val-fraction {self.val_fraction}: must be in (0, 1)")
+        _check_part(self)
         if not 0.0 <= self.iou_threshold < 1.0:
             raise ValueError(f"--iou-threshold {self.iou_threshold}: must be in [0, 1)")
 
-    @property
-    def in_channels(self) -> int:
-        return MODALITY_CHANNELS[self.modality]
+
+PARTS = {"data": DataConfig, "model": ModelConfig, "optim": OptimConfig, "eval": EvalConfig}
+# Every setting by its flat name (a flag's, a saved config.json's key) -> (part, attribute).
+# The flat names are the parts' attributes, except the network's name: ``--model``.
+FIELDS = {
+    ("model" if (part, f.name) == ("model", "name") else f.name): (part, f.name)
+    for part, cls in PARTS.items()
+    for f in dataclasses.fields(cls)
+}
+FIELDS["seed"] = (None, "seed")
+_META = {
+    flat: next(f for f in dataclasses.fields(PARTS[part]) if f.name == attr).metadata
+    for flat, (part, attr) in FIELDS.items()
+    if part is not None
+}
+_ONLY = {f: m["only"] for f, m in _META.items() if m.get("only")}
+# Each setting's declared default (None where the part resolves it, e.g. image_size): what a
+# saved config written before a setting existed is read as.
+DEFAULTS = {
+    flat: next(f.default for f in dataclasses.fields(PARTS[part]) if f.name == attr)
+    for flat, (part, attr) in FIELDS.items()
+    if part is not None
+}
+DEFAULTS["seed"] = 0
+# Derived from the parts, not kept by hand:
+ABLATIONS = tuple(f for f, net in _ONLY.items() if f.startswith("use_"))  # --no-cnn, ...
+SSM_FIELDS = tuple(f for f, net in _ONLY.items() if net == "hmt" and f not in ABLATIONS)
+# The network's fields: a checkpoint's own, whatever config evaluates it.
+NETWORK_FIELDS = tuple(
+    "model" if f.name == "name" else f.name
+    for f in dataclasses.fields(ModelConfig)
+    if f.name != "scan_impl"
+)
+# What a resumed run may change (train.workdir): how a run is carried out, not what it computes.
+RESUMABLE_FIELDS = tuple(f for f, m in _META.items() if m.get("resumable"))
+
+
+def _check_part(part) -> None:
+    """The checks every part's fields share: finite floats, fixed choices, lower bounds, and
+    the strictly positive scales; each error names the flag."""
+    for f in dataclasses.fields(part):
+        flat, value = ("model" if f.name == "name" else f.name), getattr(part, f.name)
+        # NaN passes every comparison below unnoticed (and trains a NaN model).
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"{_flag(flat)} {value}: must be a finite number")
+        if flat in CHOICES and value not in CHOICES[flat]:
+            raise ValueError(f"{_flag(flat)} {value!r}: choose from {CHOICES[flat]}")
+        if flat in AT_LEAST and value is not None and value < AT_LEAST[flat]:
+            hint = " (0: full epochs)" if flat == "max_steps_per_epoch" else ""
+            raise ValueError(f"{_flag(flat)} {value}: must be >= {AT_LEAST[flat]}{hint}")
+        if flat in ("width_scale", "lr", "width_weight") and not value > 0:
+            raise ValueError(f"{_flag(flat)} {value}: must be > 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """One run's settings in four parts, ``data``, ``model``, ``optim`` and ``eval``, and the
+    seed (initialisation, data order, split). Built from flat settings (the flags' names) by
+    ``Config.create`` or ``Config.for_dataset``; ``replace`` and ``to_dict`` speak them too,
+    so a saved ``config.json`` is one flat object."""
+
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+    optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
+    eval: EvalConfig = dataclasses.field(default_factory=EvalConfig)
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.optim.init_weights is not None and self.model.name != "grconvnet":
+            raise ValueError(
+                f"--init-weights: apply to --model grconvnet only, not {self.model.name!r}"
+            )
+
+    @classmethod
+    def create(cls, **flat) -> Config:
+        """A Config from flat settings (``lr=1e-3, model="ggcnn2", ...``); the rest default."""
+        unknown = sorted(set(flat) - set(FIELDS))
+        if unknown:
+            raise TypeError(f"Config: unknown settings {unknown}")
+        parts = {name: {} for name in PARTS}
+        for key, value in flat.items():
+            part, attr = FIELDS[key]
+            if part is not None:
+                parts[part][attr] = value
+        built = {name: PARTS[name](**values) for name, values in parts.items()}
+        return cls(**built, seed=flat.get("seed", 0))
+
+    def get(self, name: str):
+        """The setting of flat name ``name`` (``"lr"``, ``"model"``, ...)."""
+        part, attr = FIELDS[name]
+        return getattr(self if part is None else getattr(self, part), attr)
 
     @classmethod
     def for_dataset(cls, dataset: str = "synthetic_grasp", **overrides) -> Config:
-        """The paper's settings for ``dataset``, then ``overrides`` (None values ignored);
-        on the embedded datasets the small HMT also gets ``EMBEDDED_HMT``."""
+        """The paper's settings for ``dataset``, then ``overrides`` (flat settings, None values
+        ignored); on the embedded datasets the small HMT also gets ``EMBEDDED_HMT``."""
         if dataset not in DATASET_DEFAULTS:
             raise ValueError(f"--dataset {dataset!r}: choose from {tuple(DATASET_DEFAULTS)}")
         values = dict(DATASET_DEFAULTS[dataset])
         values.update({k: v for k, v in overrides.items() if v is not None})
         for f in SSM_FIELDS:
             if overrides.get(f) is not None and values.get("model", "hmt") != "hmt":
-                flag = "--" + f.replace("_", "-")
-                raise ValueError(f"{flag}: applies to --model hmt only, not {values['model']!r}")
+                raise ValueError(
+                    f"{_flag(f)}: applies to --model hmt only, not {values['model']!r}"
+                )
         embedded = dataset in EMBEDDED_DATASETS
         if (
             embedded
@@ -413,10 +502,12 @@ class Config:
             and values.get("preset") in (None, "small")
         ):
             values = {**EMBEDDED_HMT, **values}
-        return cls(dataset=dataset, **values)
+        return cls.create(dataset=dataset, **values)
 
     def replace(self, **changes) -> Config:
-        return dataclasses.replace(self, **changes)
+        """This config with flat settings ``changes``."""
+        return Config.create(**{**self.to_dict(), **changes})
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The flat settings: {flag name: value}, what config.json and reports hold."""
+        return {name: self.get(name) for name in FIELDS}

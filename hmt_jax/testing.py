@@ -107,7 +107,7 @@ def tiny_export_model():
     from hmt_jax.config import Config
     from hmt_jax.train.trainer import build_model
 
-    config = Config(preset="tiny")
+    config = Config.create(preset="tiny")
     model = build_model(config, rngs=nnx.Rngs(0))
     model.eval()
     heads = model.decoder.heads

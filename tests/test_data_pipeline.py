@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from hmt_jax.config import Config
 from hmt_jax.data import make_task
 from hmt_jax.data.transforms import PROTOCOLS
 from hmt_jax.grasp.io import read_jacquard_grasps
@@ -119,7 +119,7 @@ def test_eval_batches_cover_validation_once_with_padding(data_dir):
 
 @pytest.mark.parametrize("modality, channels", [("d", 1), ("rgb", 3), ("rgbd", 4)])
 def test_modalities_and_config_objects(data_dir, modality, channels):
-    cfg = SimpleNamespace(
+    cfg = Config.create(
         dataset="synthetic_grasp",
         dataset_config="smoke",
         data_dir=data_dir,

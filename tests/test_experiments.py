@@ -41,27 +41,30 @@ def test_components_plan_is_the_papers_seven_subsets():
         "cnn+mamba",
         "all",
     ]
-    flags = [(r.config.use_cnn, r.config.use_transformer, r.config.use_mamba) for r in plan.runs]
+    flags = [
+        (r.config.model.use_cnn, r.config.model.use_transformer, r.config.model.use_mamba)
+        for r in plan.runs
+    ]
     assert len(set(flags)) == 7 and (False, False, False) not in flags
-    assert all(r.config.model == "hmt" and r.config.use_skips for r in plan.runs)
-    assert all(r.config.modality == "rgbd" for r in plan.runs)  # the base's modality
+    assert all(r.config.model.name == "hmt" and r.config.model.use_skips for r in plan.runs)
+    assert all(r.config.model.modality == "rgbd" for r in plan.runs)  # the base's modality
     assert plan.runs[0].name == "hmt_tiny-rgbd-no_transformer-no_mamba"
     assert plan.runs[-1].name == "hmt_tiny-rgbd"
 
 
 def test_skips_modalities_baselines_plans():
     skips = ex.make_plan("skips", _base())
-    assert [(r.row, r.column, r.config.use_skips) for r in skips.runs] == [
+    assert [(r.row, r.column, r.config.model.use_skips) for r in skips.runs] == [
         (m, col, col == "with") for m in ("d", "rgb", "rgbd") for col in ("with", "without")
     ]
-    assert [r.config.in_channels for r in skips.runs] == [1, 1, 3, 3, 4, 4]
+    assert [r.config.model.in_channels for r in skips.runs] == [1, 1, 3, 3, 4, 4]
     assert skips.runs[1].name == "hmt_tiny-d-no_skips"
 
     mods = ex.make_plan("modalities", _base(), modalities=["rgbd", "d"])
-    assert [r.config.modality for r in mods.runs] == ["d", "rgbd"]  # the paper's order
+    assert [r.config.model.modality for r in mods.runs] == ["d", "rgbd"]  # the paper's order
 
     base = ex.make_plan("baselines", _base(modality="rgb"))
-    assert [(r.config.model, r.config.modality) for r in base.runs] == [
+    assert [(r.config.model.name, r.config.model.modality) for r in base.runs] == [
         ("ggcnn2", "rgb"),
         ("grconvnet", "rgb"),
         ("hmt", "rgb"),
@@ -78,8 +81,8 @@ def test_plan_options_and_errors():
     plan = ex.make_plan("components", _base(), rows=["all", "cnn"])
     assert [r.row for r in plan.runs] == ["cnn", "all"]
     cfg = ex.apply_budget(_base(epochs=10), 0.25, max_steps_per_epoch=7)
-    assert (cfg.epochs, cfg.max_steps_per_epoch) == (2, 7)  # round(2.5) is 2 (banker's)
-    assert ex.apply_budget(_base(epochs=10), 0.01).epochs == 1  # never zero epochs
+    assert (cfg.optim.epochs, cfg.optim.max_steps_per_epoch) == (2, 7)  # round(2.5) is 2 (banker's)
+    assert ex.apply_budget(_base(epochs=10), 0.01).optim.epochs == 1  # never zero epochs
     with pytest.raises(ValueError, match="--rows"):
         ex.make_plan("components", _base(), rows=["cnn+skips"])
     with pytest.raises(ValueError, match="--modality 'depth'"):
@@ -121,7 +124,7 @@ def test_ssm_sizes_reach_the_model_and_the_checkpoint_restore():
             _base(model="ggcnn2", **{f: 2})  # a flag given with another network
         # a config that carries them becomes a baseline's without them
         hmt = Config.for_dataset("synthetic_grasp")
-        assert getattr(hmt, f) is not None and getattr(hmt.replace(model="ggcnn2"), f) is None
+        assert hmt.get(f) is not None and hmt.replace(model="ggcnn2").get(f) is None
         with pytest.raises(ValueError, match=f"{flag} 0: must be >= 1"):
             _base(**{f: 0})
 
@@ -130,17 +133,22 @@ def test_train_cli_ablation_flags():
     import train
 
     cfg, _ = train.parse_args(["--no-transformer", "--no-skips"])
-    assert (cfg.use_cnn, cfg.use_transformer, cfg.use_mamba, cfg.use_skips) == (
+    assert (
+        cfg.model.use_cnn,
+        cfg.model.use_transformer,
+        cfg.model.use_mamba,
+        cfg.model.use_skips,
+    ) == (
         True,
         False,
         True,
         False,
     )
     cfg, _ = train.parse_args([])
-    assert cfg.use_cnn and cfg.use_skips
-    assert (cfg.d_state, cfg.ssm_expand) == (4, 1)  # the embedded default's small HMT
+    assert cfg.model.use_cnn and cfg.model.use_skips
+    assert (cfg.model.d_state, cfg.model.ssm_expand) == (4, 1)  # the embedded default's small HMT
     cfg, _ = train.parse_args(["--d-state", "16", "--ssm-expand", "2"])
-    assert (cfg.d_state, cfg.ssm_expand) == (16, 2)
+    assert (cfg.model.d_state, cfg.model.ssm_expand) == (16, 2)
 
 
 # --------------------------------------------------------------------------- rendering
@@ -232,7 +240,7 @@ def test_finished_runs_are_reused_and_conflicts_stop_early(tmp_path):
         calls.append(run_dir.name)
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.json").write_text(json.dumps(config.to_dict()))
-        if config.modality == "rgb" and len(calls) == 2:
+        if config.model.modality == "rgb" and len(calls) == 2:
             raise KeyboardInterrupt  # interrupted mid-table: rgb has no report.json
         report = _report(0.5)
         (run_dir / "report.json").write_text(json.dumps(report))
@@ -261,7 +269,7 @@ def test_nonfinite_run_is_reported_and_others_continue(tmp_path):
     plan = ex.make_plan("baselines", _base())
 
     def runner(config, run_dir):
-        if config.model == "grconvnet":
+        if config.model.name == "grconvnet":
             raise NonFiniteLossError("20 consecutive non-finite losses")
         return _report(0.5)
 
@@ -320,6 +328,10 @@ def test_cli_loss_and_zoom_flags_reach_the_plan(tmp_path, monkeypatch):
     argv = ["baselines", "--loss", "mean", "--width-weight", "1", "--zoom", "0.5", "1"]
     assert ex.main([*argv, "--dry-run", "--workdir", str(tmp_path)]) == 0
     base = seen["base"]
-    assert (base.loss, base.width_weight, base.zoom) == ("mean", 1.0, (0.5, 1.0))
+    assert (base.optim.loss, base.optim.width_weight, base.data.zoom) == ("mean", 1.0, (0.5, 1.0))
     default = Config.for_dataset("synthetic_grasp")
-    assert (default.loss, default.width_weight, default.zoom) == ("positive", 5.0, (1.0, 1.0))
+    assert (default.optim.loss, default.optim.width_weight, default.data.zoom) == (
+        "positive",
+        5.0,
+        (1.0, 1.0),
+    )

@@ -67,7 +67,7 @@ def test_a_wheel_outside_the_repository_builds_synthetic_grasp_and_trains(wheel,
         from hmt_jax.train.trainer import train_and_evaluate
         prepare("synthetic_grasp", "tfds", config="smoke")
         # GG-CNN2 compiles in seconds (the tiny HMT in tens): what is tested is the install.
-        cfg = Config(dataset="synthetic_grasp", dataset_config="smoke", data_dir="tfds",
+        cfg = Config.create(dataset="synthetic_grasp", dataset_config="smoke", data_dir="tfds",
                      model="ggcnn2", preset="tiny", batch_size=2, epochs=1,
                      max_steps_per_epoch=2, lr=1e-3)
         report = train_and_evaluate(cfg, "run")
@@ -89,7 +89,7 @@ def test_an_export_is_served_by_jax_numpy_and_opencv_only(wheel, tmp_path):
     from hmt_jax.deploy.export import export_model
     from hmt_jax.train.trainer import build_model
 
-    cfg = Config(preset="tiny", image_size=64)
+    cfg = Config.create(preset="tiny", image_size=64)
     model = build_model(cfg, rngs=nnx.Rngs(0))
     model.eval()
     path = export_model(model, cfg, tmp_path / "tiny.hmt", platforms=("cpu",))

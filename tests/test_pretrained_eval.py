@@ -213,7 +213,7 @@ def test_init_weights_fine_tunes_from_the_file(small_weights, smoke_dir, tmp_pat
     with pytest.raises(WeightsFileError, match=r"channel size: the file has 4, the network 32"):
         trainer.train_and_evaluate(cfg.replace(channel_size=32), tmp_path / "bad")
     with pytest.raises(ValueError, match="--init-weights: apply to --model grconvnet only"):
-        Config(init_weights=str(small_weights))
+        Config.create(init_weights=str(small_weights))
 
 
 def test_predictor_and_export_from_weights(small_weights, tmp_path, capsys):

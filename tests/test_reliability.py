@@ -215,7 +215,7 @@ def test_non_finite_hyper_parameters_are_argument_errors(capsys):
         assert e.value.code == 2
         assert f"--lr {float(value)}: must be a finite number" in capsys.readouterr().err
     with pytest.raises(ValueError, match="--val-fraction nan: must be a finite number"):
-        Config(val_fraction=float("nan"))
+        Config.create(val_fraction=float("nan"))
 
 
 def test_a_run_with_only_non_finite_steps_fails_without_a_best_checkpoint(data_dir, tmp_path):
@@ -370,7 +370,7 @@ def test_second_run_on_a_workdir_is_refused_naming_the_holder(tmp_path):
     try:
         assert holder.stdout.readline().strip() == "locked"
         with pytest.raises(WorkdirBusyError, match=f"in use by process {holder.pid} on "):
-            train_and_evaluate(Config(preset="tiny"), workdir)
+            train_and_evaluate(Config.create(preset="tiny"), workdir)
         assert not (workdir / "config.json").exists()  # refused before writing anything
     finally:
         holder.communicate("", timeout=60)
@@ -437,7 +437,7 @@ def test_bad_flags_fail_before_the_dataset_is_built(capsys):
             train.parse_args(argv)
         assert e.value.code == 2 and needle in capsys.readouterr().err
     with pytest.raises(ValueError, match="--scan-impl 'nonsense': choose from"):
-        Config(scan_impl="nonsense")
+        Config.create(scan_impl="nonsense")
 
 
 def test_evaluate_a_missing_folder_creates_nothing(tmp_path, capsys):
@@ -651,7 +651,7 @@ def test_allow_changed_config_with_another_network_is_one_line_and_changes_nothi
     )
     assert json.loads((workdir / "config.json").read_text())["model"] == "grconvnet"  # as it was
     # A change of a network field that leaves the parameters as they are still resumes.
-    drop = Config(model="grconvnet", dropout=0.1)
+    drop = Config.create(model="grconvnet", dropout=0.1)
     assert parameter_shapes(drop) == parameter_shapes(drop.replace(dropout=0.3))
 
 

@@ -110,7 +110,7 @@ def test_train_resume_evaluate_export_predict(data_dir, tmp_path):
     call, meta = load_exported(out_path)
     assert meta["image_size"] == 64 and meta["in_channels"] == 4 and meta["rank"] == "slack"
     x = jax.random.normal(jax.random.key(0), (3, 64, 64, 4))
-    live_fn = jax.jit(inference_fn(model, 3, rank=mcfg.rank))
+    live_fn = jax.jit(inference_fn(model, 3, rank=mcfg.eval.rank))
     live = live_fn(x)
     got = call(np.asarray(x))
     # Same program, same device: the deserialized export computes what the live model does.
@@ -188,7 +188,7 @@ from hmt_jax import parallel
 from hmt_jax.config import Config
 from hmt_jax.train.trainer import build_model, build_optimizer, make_train_step
 assert jax.device_count() == 2, jax.devices()
-cfg = Config(preset="tiny", batch_size=4, scan_impl=sys.argv[1])
+cfg = Config.create(preset="tiny", batch_size=4, scan_impl=sys.argv[1])
 rng = np.random.default_rng(0)
 batches = [{"image": rng.standard_normal((4, 64, 64, 4)).astype(np.float32),
             "target": rng.uniform(-1, 1, (4, 64, 64, 4)).astype(np.float32)} for _ in range(2)]
@@ -280,7 +280,9 @@ class _NaNTask:
 def test_nonfinite_steps_are_skipped_then_stop_the_run(tmp_path):
     from hmt_jax.train.trainer import NonFiniteLossError, train_fold
 
-    cfg = Config(model="ggcnn2", preset="tiny", batch_size=4, epochs=3, max_consecutive_nonfinite=2)
+    cfg = Config.create(
+        model="ggcnn2", preset="tiny", batch_size=4, epochs=3, max_consecutive_nonfinite=2
+    )
     with pytest.raises(
         NonFiniteLossError, match=r"every training step was non-finite \(steps 1-2\)"
     ):
@@ -329,14 +331,14 @@ def test_real_jacquard_samples_train_evaluate_export_predict(jacquard_samples, t
 def test_learning_rate_schedules():
     from hmt_jax.train.trainer import learning_rate
 
-    assert learning_rate(Config(lr=3e-4, lr_schedule="constant"), 100) == 3e-4
-    sched = learning_rate(Config(lr=1e-3, lr_schedule="cosine"), 100)
+    assert learning_rate(Config.create(lr=3e-4, lr_schedule="constant"), 100) == 3e-4
+    sched = learning_rate(Config.create(lr=1e-3, lr_schedule="cosine"), 100)
     assert float(sched(0)) == 0.0  # warm-up starts from zero ...
     np.testing.assert_allclose(float(sched(5)), 1e-3, rtol=1e-6)  # ... peaks at 5% ...
     assert float(sched(50)) < float(sched(20)) < 1e-3  # ... then decays ...
     np.testing.assert_allclose(float(sched(100)), 1e-5, rtol=1e-4)  # ... to 1% at the end
     with pytest.raises(ValueError, match="--lr-schedule 'linear'"):
-        Config(lr_schedule="linear")
+        Config.create(lr_schedule="linear")
 
 
 def test_positive_loss_run_writes_its_curve_and_a_diagnosis(data_dir, tmp_path):
@@ -377,17 +379,17 @@ def test_evaluating_on_another_dataset_drops_the_runs_dataset_config():
 
     saved = Config.for_dataset("sim_grasp", dataset_config="isolated-1000", preset="tiny")
     other = config_for_evaluation(saved, {"dataset": "synthetic_grasp", "split": None})
-    assert (other.dataset, other.dataset_config, other.split) == (
+    assert (other.data.dataset, other.data.dataset_config, other.data.split) == (
         "synthetic_grasp",
         None,
-        saved.split,
+        saved.data.split,
     )
     # given with it, or the same dataset: the config is the command line's or the run's
     assert (
         config_for_evaluation(
             saved, {"dataset": "synthetic_grasp", "dataset_config": "moderate"}
-        ).dataset_config
+        ).data.dataset_config
         == "moderate"
     )
     same = config_for_evaluation(saved, {"dataset": "sim_grasp", "dataset_config": None})
-    assert same.dataset_config == "isolated-1000"
+    assert same.data.dataset_config == "isolated-1000"

@@ -101,11 +101,11 @@ def test_positive_weighting_without_grasp_pixels_is_the_plain_loss():
 )
 def test_config_rejects_bad_lever_values(changes, message):
     with pytest.raises(ValueError, match=message):
-        Config(**changes)
+        Config.create(**changes)
 
 
 def test_zoom_is_stored_as_a_float_pair():
-    assert Config(zoom=[1, 1]).zoom == (1.0, 1.0)
+    assert Config.create(zoom=[1, 1]).data.zoom == (1.0, 1.0)
 
 
 def _rect(row, col, angle, length, width):
@@ -117,25 +117,33 @@ def test_the_embedded_default_uses_the_levers_and_the_paper_protocols_do_not():
     from hmt_jax.data.transforms import PROTOCOLS
 
     synthetic = Config.for_dataset("synthetic_grasp")
-    assert synthetic.loss == "positive" and synthetic.zoom == (1.0, 1.0)
-    assert synthetic.width_weight == 5.0 and synthetic.rank == "slack"
-    assert synthetic.quality_target == "binary"  # "opening" was measured and not kept
-    assert (synthetic.d_state, synthetic.ssm_expand) == (4, 1) == tuple(EMBEDDED_HMT.values())
-    assert Config.for_dataset("sim_grasp").d_state == 4  # trains like synthetic_grasp
-    assert Config.for_dataset("sim_grasp").rank == "quality"  # slack: measured on synthetic
+    assert synthetic.optim.loss == "positive" and synthetic.data.zoom == (1.0, 1.0)
+    assert synthetic.optim.width_weight == 5.0 and synthetic.eval.rank == "slack"
+    assert synthetic.data.quality_target == "binary"  # "opening" was measured and not kept
+    assert (
+        (synthetic.model.d_state, synthetic.model.ssm_expand)
+        == (4, 1)
+        == tuple(EMBEDDED_HMT.values())
+    )
+    assert Config.for_dataset("sim_grasp").model.d_state == 4  # trains like synthetic_grasp
+    assert Config.for_dataset("sim_grasp").eval.rank == "quality"  # slack: measured on synthetic
     # the cheaper SSM belongs to the small HMT: other networks and presets keep their own
     for other in (dict(model="grconvnet"), dict(model="ggcnn2"), dict(preset="tiny")):
         cfg = Config.for_dataset("synthetic_grasp", **other)
-        assert (cfg.d_state, cfg.ssm_expand) == (None, None), other
-    assert Config.for_dataset("synthetic_grasp", d_state=16).d_state == 16  # a flag wins
+        assert (cfg.model.d_state, cfg.model.ssm_expand) == (None, None), other
+    assert Config.for_dataset("synthetic_grasp", d_state=16).model.d_state == 16  # a flag wins
     for name in ("cornell", "jacquard", "ocid_grasp"):
         paper = Config.for_dataset(name)
         # GR-ConvNet's loss and its loaders' zoom: the protocol's own range is used.
-        assert paper.loss == "mean" and paper.zoom is None and paper.width_weight == 1.0
-        assert paper.quality_target == "binary"  # the reference's 1 on grasp pixels
-        assert paper.rank == "quality"  # the reference's peaks of the quality map
+        assert (
+            paper.optim.loss == "mean"
+            and paper.data.zoom is None
+            and paper.optim.width_weight == 1.0
+        )
+        assert paper.data.quality_target == "binary"  # the reference's 1 on grasp pixels
+        assert paper.eval.rank == "quality"  # the reference's peaks of the quality map
         assert PROTOCOLS[name].zoom == (0.5, 1.0)
-        assert (paper.d_state, paper.ssm_expand) == (None, None)  # the paper's SSM
+        assert (paper.model.d_state, paper.model.ssm_expand) == (None, None)  # the paper's SSM
 
 
 def test_failure_causes_by_counterfactual_edits():
@@ -187,7 +195,7 @@ def test_every_lever_is_a_valid_config():
     spec.loader.exec_module(levers)
     for name in levers.LEVERS:
         cfg = levers.lever_config(name, 1)
-        assert cfg.seed == 1 and cfg.dataset == "synthetic_grasp"
+        assert cfg.seed == 1 and cfg.data.dataset == "synthetic_grasp"
     with pytest.raises(ValueError, match="--levers 'nope'"):
         levers.lever_config("nope", 0)
     # the embedded default trains what the lever that decided it trained, validated alike
@@ -213,7 +221,7 @@ def test_a_finished_lever_run_of_another_configuration_is_not_reused(tmp_path):
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict()))
     (run_dir / "report.json").write_text(json.dumps({"accuracy": 0.4}))
     assert levers.run("reference", 0, tmp_path) == {"accuracy": 0.4}  # the same: reused
-    edited = {**cfg.to_dict(), "lr": cfg.lr * 2}
+    edited = {**cfg.to_dict(), "lr": cfg.optim.lr * 2}
     (run_dir / "config.json").write_text(json.dumps(edited))
     with pytest.raises(ValueError, match="another configuration .*lr"):
         levers.run("reference", 0, tmp_path)

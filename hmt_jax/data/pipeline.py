@@ -3,7 +3,7 @@
 ``make_task(config)`` is what training uses::
 
     task = make_task(config, workdir="runs/x")   # builds the dataset if needed, splits it
-    it = task.train_iterator(num_epochs=config.epochs, seed=config.seed)
+    it = task.train_iterator(num_epochs=config.optim.epochs, seed=config.seed)
     batch = next(it)                             # {"image": (B, S, S, C), "target": (B, S, S, 4)}
     state = it.get_state()                       # JSON-serialisable; it.set_state(state) resumes
     for eval_batch in task.eval_batches(pad_to_multiple=n_devices): ...
@@ -367,13 +367,12 @@ def check_unique_ids(image_ids, where) -> None:
 def make_task(config=None, *, workdir: str | Path | None = None, **overrides) -> GraspTask:
     """Build (if needed), load and split the dataset a run configuration asks for.
 
-    ``config`` is any object with (some of) the :data:`TASK_FIELDS` of
-    ``hmt_jax.config.Config``; a missing field (or ``config=None``) takes Config's default,
-    and ``overrides`` replace them.
+    ``config``: a ``hmt_jax.config.Config`` (None: its defaults), whose :data:`TASK_FIELDS`
+    settings ``overrides`` (flat names) replace.
     """
-    defaults = Config()
+    defaults = Config.create()
     source = defaults if config is None else config
-    cfg = {k: getattr(source, k, getattr(defaults, k)) for k in TASK_FIELDS}
+    cfg = {k: source.get(k) for k in TASK_FIELDS}
     cfg.update(overrides)
     name = cfg["dataset"]
     data_dir = Path(cfg["data_dir"]).expanduser() if cfg["data_dir"] else default_data_dir(workdir)

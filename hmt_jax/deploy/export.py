@@ -122,12 +122,12 @@ def export_model(
         checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in scan_native.TARGETS]
         meta_scan["native_kernel_abi"] = scan_native.KERNEL_ABI
     model.eval()
-    width_scale = config.width_scale
-    rank = config.rank
+    width_scale = config.data.width_scale
+    rank = config.eval.rank
     fn = jax.jit(inference_fn(model, num_grasps, impl, width_scale, rank))
     (b,) = jax.export.symbolic_shape("b")
     spec = jax.ShapeDtypeStruct(
-        (b, config.image_size, config.image_size, config.in_channels), jnp.float32
+        (b, config.model.image_size, config.model.image_size, config.model.in_channels), jnp.float32
     )
     exported = jax.export.export(fn, platforms=platforms, disabled_checks=checks)(spec)
     blob = bytes(exported.serialize())
@@ -314,8 +314,8 @@ def main(argv=None) -> int:
             p.error(str(e))
     size = out.stat().st_size / 2**20
     print(
-        f"wrote {out} ({fmt}, {size:.1f} MiB): {config.model}/{config.preset}, "
-        f"{config.image_size}px x {config.in_channels}ch ({config.modality})"
+        f"wrote {out} ({fmt}, {size:.1f} MiB): {config.model.name}/{config.model.preset}, "
+        f"{config.model.image_size}px x {config.model.in_channels}ch ({config.model.modality})"
     )
     return 0
 

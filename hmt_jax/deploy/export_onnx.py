@@ -122,15 +122,15 @@ def convert(model, config, num_grasps: int = 1, batch: int = 1, scan_impl=DEFAUL
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
     model.eval()
-    width_scale = config.width_scale
-    rank = config.rank
+    width_scale = config.data.width_scale
+    rank = config.eval.rank
     infer = inference_fn(model, num_grasps, scan_impl, width_scale, rank)
 
     def fn(image):
         out = infer(image)
         return tuple(out[k] for k in OUTPUTS)
 
-    shape = (batch, config.image_size, config.image_size, config.in_channels)
+    shape = (batch, config.model.image_size, config.model.image_size, config.model.in_channels)
     with _quiet_plugin_imports(), _edge_pad_for_conversion(), warnings.catch_warnings():
         # jax2onnx's flax plugins still read ``Variable.value``; nothing for us to act on.
         warnings.simplefilter("ignore", DeprecationWarning)

@@ -66,8 +66,8 @@ def inference_fn(
     """model (eval mode) -> pure function image -> dict of maps and grasps (see module doc).
 
     ``width_scale``: the factor the network's width output is multiplied by to give the
-    opening in px (``Config.width_scale``: the scale it was trained with). ``rank``: what
-    orders the grasps (``Config.rank``; ``hmt_jax.grasp.decode_reference.rerank``).
+    opening in px (``Config.data.width_scale``: the scale it was trained with). ``rank``: what
+    orders the grasps (``Config.eval.rank``; ``hmt_jax.grasp.decode_reference.rerank``).
 
     ``scan_impl`` (a ``hmt_jax.ops.IMPLS`` name) replaces the model's selective-scan
     implementation in the traced copy only; every impl computes the same recurrence, and the
@@ -109,15 +109,15 @@ def model_meta(config, num_grasps: int, batch: str) -> dict:
     ``batch`` naming the leading axis."""
     return {
         "format_version": FORMAT_VERSION,
-        "image_size": config.image_size,
-        "in_channels": config.in_channels,
-        "modality": config.modality,
+        "image_size": config.model.image_size,
+        "in_channels": config.model.in_channels,
+        "modality": config.model.modality,
         "num_grasps": num_grasps,
-        "model": config.model,
-        "preset": config.preset,
-        "width_scale": config.width_scale,
-        "rank": config.rank,
-        "normalisation": normalisation_info(config.modality),
+        "model": config.model.name,
+        "preset": config.model.preset,
+        "width_scale": config.data.width_scale,
+        "rank": config.eval.rank,
+        "normalisation": normalisation_info(config.model.modality),
         "outputs": {
             "q": f"({batch},S,S)",
             "angle": f"({batch},S,S) rad",

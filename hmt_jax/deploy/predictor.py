@@ -232,15 +232,15 @@ class GraspPredictor:
 
         from hmt_jax.deploy.inference import inference_fn, normalisation_info
 
-        rank = config.rank
-        fn = jax.jit(inference_fn(net, num_grasps, width_scale=config.width_scale, rank=rank))
+        rank = config.eval.rank
+        fn = jax.jit(inference_fn(net, num_grasps, width_scale=config.data.width_scale, rank=rank))
         meta = {
-            "image_size": config.image_size,
-            "in_channels": config.in_channels,
-            "modality": config.modality,
+            "image_size": config.model.image_size,
+            "in_channels": config.model.in_channels,
+            "modality": config.model.modality,
             "num_grasps": num_grasps,
-            "normalisation": normalisation_info(config.modality),
-            "width_scale": config.width_scale,
+            "normalisation": normalisation_info(config.model.modality),
+            "width_scale": config.data.width_scale,
             "rank": rank,
             **extra_meta,
         }

@@ -198,8 +198,8 @@ def diagnose_split(
     iou_mode: str = "raster",
 ):
     """Scores ``task``'s validation split with ``fwd`` (image batch -> (B, H, W, 4)) and
-    classifies every result, its peaks ranking ``rank`` (``Config.rank``) and a match needing
-    ``iou_threshold`` (``Config.iou_threshold``, ``iou_mode``: the run's own metric);
+    classifies every result, its peaks ranking ``rank`` (``Config.eval.rank``) and a match needing
+    ``iou_threshold`` (``Config.eval.iou_threshold``, ``iou_mode``: the run's own metric);
     ``target_maps``: also scores the split's own target maps (ranked by quality), per quality
     drawing. -> (summary dict, figure paths)."""
     from hmt_jax.figures import batch_grasp_figure, save_png
@@ -325,7 +325,11 @@ def diagnose(
 
     report = {"checkpoint": str(ckpt), "config": config.to_dict()}
     # The run's own ranking and match rule (the rectangle metric's IoU threshold and mode).
-    metric = dict(rank=config.rank, iou_threshold=config.iou_threshold, iou_mode=config.iou_mode)
+    metric = dict(
+        rank=config.eval.rank,
+        iou_threshold=config.eval.iou_threshold,
+        iou_mode=config.eval.iou_mode,
+    )
     report["val"], val_figs = diagnose_split(
         fwd, task, figures=figures, out_dir=out_dir, target_maps=True, **metric
     )

@@ -49,15 +49,15 @@ class EvaluateWeightsError(ValueError):
 def _reference_data(config: Config, subset: str, overrides: dict):
     from hmt_jax.data.jacquard_reference import ReferenceJacquard
 
-    if config.dataset != "jacquard":
+    if config.data.dataset != "jacquard":
         raise EvaluateWeightsError(
             f"--protocol reference reproduces GR-ConvNet's Jacquard evaluation: use --dataset "
-            f"jacquard, not {config.dataset!r} (or --protocol default)"
+            f"jacquard, not {config.data.dataset!r} (or --protocol default)"
         )
-    if not config.manual_dir:
+    if not config.data.manual_dir:
         raise EvaluateWeightsError("--protocol reference reads the raw views: give --manual-dir")
     wrong = {
-        "--dataset-config": (config.dataset_config, (None, "perfect"), "perfect depth"),
+        "--dataset-config": (config.data.dataset_config, (None, "perfect"), "perfect depth"),
         "--num-grasps": (overrides.get("num_grasps"), (None, 1), "top-1"),
         "--iou-mode": (overrides.get("iou_mode"), (None, "raster"), "raster IoU"),
         "--width-scale": (overrides.get("width_scale"), (None, WIDTH_SCALE), "width x 150"),
@@ -70,12 +70,12 @@ def _reference_data(config: Config, subset: str, overrides: dict):
                 "--protocol default for other settings"
             )
     data = ReferenceJacquard(
-        Path(config.manual_dir),
-        modality=config.modality,
-        output_size=config.image_size,
+        Path(config.data.manual_dir),
+        modality=config.model.modality,
+        output_size=config.model.image_size,
         subset=subset,
-        train_fraction=1.0 - config.val_fraction,
-        eval_batch_size=config.eval_batch_size,
+        train_fraction=1.0 - config.data.val_fraction,
+        eval_batch_size=config.eval.eval_batch_size,
     )
     return data, data.names
 
@@ -140,7 +140,7 @@ def evaluate_weights(
     with tqdm(total=data.val_size, desc=f"evaluate {Path(weights).name}", unit="img") as bar:
         result = evaluate_config(
             lambda x: _forward(net, x),
-            data.eval_batches(pad_to_multiple=config.eval_batch_size),
+            data.eval_batches(pad_to_multiple=config.eval.eval_batch_size),
             config,
             progress=bar,
         )
@@ -149,7 +149,7 @@ def evaluate_weights(
         "weights": str(weights),
         "model": model,
         "architecture": arch.to_dict(),
-        "dataset": config.dataset,
+        "dataset": config.data.dataset,
         "subset": subset,
         "per_fold": [fold],
         **aggregate_folds([fold]),

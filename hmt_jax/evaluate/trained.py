@@ -36,7 +36,9 @@ from hmt_jax.train.checkpoints import load_model
 def measure_latency(model, config: Config, repeats: int = 20, warmup: int = 3) -> dict:
     """Median forward time of one image (batch 1) after warm-up, on the default device."""
     fwd = nnx.jit(lambda m, x: m(x))
-    x = jax.numpy.zeros((1, config.image_size, config.image_size, config.in_channels))
+    x = jax.numpy.zeros(
+        (1, config.model.image_size, config.model.image_size, config.model.in_channels)
+    )
     for _ in range(warmup):
         jax.block_until_ready(fwd(model, x))
     times = []
@@ -55,15 +57,21 @@ def measure_latency(model, config: Config, repeats: int = 20, warmup: int = 3) -
 def write_figures(model, config, data, n: int, out_dir: Path) -> list[str]:
     paths = []
     fwd = nnx.jit(lambda m, x: m(x))
-    for batch in data.eval_batches(pad_to_multiple=config.eval_batch_size):
+    for batch in data.eval_batches(pad_to_multiple=config.eval.eval_batch_size):
         pred = np.asarray(fwd(model, batch["image"]))
-        q, angle, width = maps_from_prediction(pred, config.width_scale)
+        q, angle, width = maps_from_prediction(pred, config.data.width_scale)
         from hmt_jax.grasp.decode_reference import candidates, detect_grasps, peak_quality, rerank
 
-        # The grasps the score counts: the candidate peaks in the run's order (Config.rank).
-        k = candidates(config.rank, config.num_grasps)
+        # The grasps the score counts: the candidate peaks in the run's order (Config.eval.rank).
+        k = candidates(config.eval.rank, config.eval.num_grasps)
         det = detect_grasps(q, angle, width, num_peaks=k)  # (B, k, 5)
-        det = rerank(det, peak_quality(q, det), config.rank, config.num_grasps, config.width_scale)
+        det = rerank(
+            det,
+            peak_quality(q, det),
+            config.eval.rank,
+            config.eval.num_grasps,
+            config.data.width_scale,
+        )
         for i in np.flatnonzero(batch["valid"]):
             if len(paths) >= n:
                 return paths
@@ -133,7 +141,7 @@ def config_for_evaluation(saved: Config, overrides: dict) -> Config:
     given too: they name a config and files of the dataset it trained on (a ``sim_grasp``
     run's ``isolated-1000`` is no ``synthetic_grasp`` config)."""
     overrides = {k: v for k, v in overrides.items() if v is not None}
-    if overrides.get("dataset", saved.dataset) != saved.dataset:
+    if overrides.get("dataset", saved.data.dataset) != saved.data.dataset:
         overrides.setdefault("dataset_config", None)
         overrides.setdefault("manual_dir", None)
     return saved.replace(**overrides)
@@ -175,7 +183,7 @@ def evaluate(
         with tqdm(total=data.val_size, desc=f"evaluate fold {fold}", unit="img") as bar:
             result = evaluate_config(
                 lambda x, fwd=fwd, model=model: fwd(model, x),
-                data.eval_batches(pad_to_multiple=config.eval_batch_size),
+                data.eval_batches(pad_to_multiple=config.eval.eval_batch_size),
                 config,
                 progress=bar,
             )

@@ -43,12 +43,13 @@ from hmt_jax.cli import RunConflictError
 from hmt_jax.config import (
     DATASET_DEFAULTS,
     MODALITIES,
+    RESUMABLE_FIELDS,
     SSM_FIELDS,
     Config,
     add_config_flags,
 )
 from hmt_jax.files import atomic_write_text
-from hmt_jax.train.workdir import RESUMABLE_CHANGES, config_differences
+from hmt_jax.train.workdir import config_differences
 
 # Display order and names of the paper (D, RGB, RGB-D).
 MODALITY_ORDER = ("d", "rgb", "rgbd")
@@ -156,20 +157,18 @@ class Plan:
 
 def run_name(config: Config) -> str:
     """The run's folder: model (preset or input size), modality, ablations."""
-    if config.model == "hmt":
-        name = f"hmt_{config.preset}-{config.modality}"
-        off = [
-            f for f in ("cnn", "transformer", "mamba", "skips") if not getattr(config, f"use_{f}")
-        ]
+    if config.model.name == "hmt":
+        name = f"hmt_{config.model.preset}-{config.model.modality}"
+        off = [f for f in ("cnn", "transformer", "mamba", "skips") if not config.get(f"use_{f}")]
         return name + "".join(f"-no_{f}" for f in off)
-    return f"{config.model}_{config.image_size}px-{config.modality}"
+    return f"{config.model.name}_{config.model.image_size}px-{config.model.modality}"
 
 
 def apply_budget(config: Config, budget: float, max_steps_per_epoch: int | None = None) -> Config:
     """Epochs scaled by ``budget`` (at least one); optionally truncated epochs."""
     if not budget > 0:
         raise ValueError(f"--budget {budget}: must be > 0")
-    changes = {"epochs": max(1, round(budget * config.epochs))}
+    changes = {"epochs": max(1, round(budget * config.optim.epochs))}
     if max_steps_per_epoch is not None:
         changes["max_steps_per_epoch"] = max_steps_per_epoch
     return config.replace(**changes)
@@ -186,12 +185,12 @@ def make_plan(
     """The runs of ``table`` on ``base`` (dataset, protocol, preset, optimiser, budget).
 
     ``modalities`` defaults to D, RGB, RGB-D for ``skips`` and ``modalities`` and to
-    ``base.modality`` otherwise; ``rows`` keeps only those row keys (``row_keys(table)``).
+    ``base.model.modality`` otherwise; ``rows`` keeps only those row keys (``row_keys(table)``).
     """
     if table not in TABLES:
         raise ValueError(f"table {table!r}: choose from {tuple(TABLES)}")
     if modalities is None:
-        modalities = MODALITY_ORDER if table in ("skips", "modalities") else (base.modality,)
+        modalities = MODALITY_ORDER if table in ("skips", "modalities") else (base.model.modality,)
     for m in modalities:
         if m not in MODALITIES:
             raise ValueError(f"--modality {m!r}: choose from {MODALITY_ORDER}")
@@ -241,7 +240,7 @@ def check_conflicts(plan: Plan, workdir: Path) -> None:
                 raise RunConflictError(f"{path.parent}: report.json without config.json")
             continue
         saved = json.loads(path.read_text())
-        diff = config_differences(saved, run.config, ignore=RESUMABLE_CHANGES)
+        diff = config_differences(saved, run.config, ignore=RESUMABLE_FIELDS)
         if diff:
             detail = ", ".join(diff)
             raise RunConflictError(
@@ -319,13 +318,18 @@ def summarize(report: dict | None) -> dict:
 
 
 def paper_accuracy(config: Config) -> float | None:
-    key = (config.model, config.modality, config.use_cnn, config.use_transformer)
-    key += (config.use_mamba, config.use_skips)
-    return PAPER.get((config.dataset, config.split), {}).get(key)
+    key = (
+        config.model.name,
+        config.model.modality,
+        config.model.use_cnn,
+        config.model.use_transformer,
+    )
+    key += (config.model.use_mamba, config.model.use_skips)
+    return PAPER.get((config.data.dataset, config.data.split), {}).get(key)
 
 
 def table_json(plan: Plan, reports: dict[str, dict], command: str = "") -> dict:
-    base = plan.runs[0].config if plan.runs else Config()
+    base = plan.runs[0].config if plan.runs else Config.create()
     cells = []
     for run in plan.runs:
         c = run.config
@@ -334,22 +338,22 @@ def table_json(plan: Plan, reports: dict[str, dict], command: str = "") -> dict:
                 "row": run.row,
                 "column": run.column,
                 "run": run.name,
-                "model": c.model,
-                "modality": c.modality,
-                **{f: getattr(c, f) for f in ("use_cnn", "use_transformer", "use_mamba")},
-                "use_skips": c.use_skips,
+                "model": c.model.name,
+                "modality": c.model.modality,
+                **{f: c.get(f) for f in ("use_cnn", "use_transformer", "use_mamba")},
+                "use_skips": c.model.use_skips,
                 "paper_accuracy_pct": paper_accuracy(c),
                 **summarize(reports.get(run.name)),
             }
         )
     settings = {
-        k: getattr(base, k)
+        k: base.get(k)
         for k in ("dataset", "dataset_config", "split", "folds", "val_fraction", "preset")
         + ("image_size", "epochs", "max_steps_per_epoch", "batch_size", "lr", "lr_schedule", "seed")
     }
     # the HMT rows' SSM sizes (None: the preset's), whichever network the first row is
-    hmt = next((r.config for r in plan.runs if r.config.model == "hmt"), base)
-    settings.update({f: getattr(hmt, f) for f in SSM_FIELDS})
+    hmt = next((r.config for r in plan.runs if r.config.model.name == "hmt"), base)
+    settings.update({f: hmt.get(f) for f in SSM_FIELDS})
     return {
         "table": plan.table,
         "title": TABLES[plan.table],
@@ -533,8 +537,8 @@ def main(argv=None) -> int:
     command = "python -m hmt_jax.experiments " + shlex.join(argv)
     if dry_run:
         c = plan.runs[0].config
-        steps = c.max_steps_per_epoch or "all"
-        print(f"{plan.table}: {len(plan.runs)} runs, {c.epochs} epoch(s) x {steps} steps")
+        steps = c.optim.max_steps_per_epoch or "all"
+        print(f"{plan.table}: {len(plan.runs)} runs, {c.optim.epochs} epoch(s) x {steps} steps")
         for run in plan.runs:
             print(f"{run.row:>18} | {run.column:<8} -> {workdir / run.name}")
         return 0

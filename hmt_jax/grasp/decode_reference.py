@@ -15,7 +15,7 @@ quality map is bit-identical to the reference's. Peaks follow skimage 0.26
 - greedily, each candidate is kept unless within Chebyshev distance ``< min_distance`` of one
   already kept, until ``num_peaks`` are kept (skimage's ``ensure_spacing``).
 
-What orders the grasps (:func:`rerank`, ``Config.rank``): "quality", the reference's, is the
+What orders the grasps (:func:`rerank`, ``Config.eval.rank``): "quality", the reference's, is the
 peaks' quality. "slack" (ours) takes the :data:`SLACK_CANDIDATES` best peaks by quality, each
 where the reference would put it, and orders them by quality x ``1 - opening / width_scale``
 (clipped to [0, 1]), the fraction of the gripper's maximum opening left unused: of two about

@@ -155,24 +155,24 @@ def evaluate_config(predict_fn, batches: Iterable[dict], config, progress=None) 
     return evaluate_batches(
         predict_fn,
         batches,
-        num_grasps=config.num_grasps,
-        iou_mode=config.iou_mode,
-        iou_threshold=config.iou_threshold,
+        num_grasps=config.eval.num_grasps,
+        iou_mode=config.eval.iou_mode,
+        iou_threshold=config.eval.iou_threshold,
         progress=progress,
-        width_scale=config.width_scale,
-        rank=config.rank,
+        width_scale=config.data.width_scale,
+        rank=config.eval.rank,
     )
 
 
 def protocol_summary(config) -> dict:
     """The evaluation protocol of ``config`` as the evaluation reports record it."""
     return {
-        "num_grasps": config.num_grasps,
-        "iou_mode": config.iou_mode,
-        "iou_threshold": config.iou_threshold,
+        "num_grasps": config.eval.num_grasps,
+        "iou_mode": config.eval.iou_mode,
+        "iou_threshold": config.eval.iou_threshold,
         "angle_threshold_deg": 30,
-        "width_scale": config.width_scale,
-        "rank": config.rank,
+        "width_scale": config.data.width_scale,
+        "rank": config.eval.rank,
     }
 
 

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from hmt_jax.config import PRESET_IMAGE_SIZE, PRESETS
+from hmt_jax.config import ABLATIONS, PRESET_IMAGE_SIZE, PRESETS
 from hmt_jax.models.common import linear, torch_default_bias_init, torch_default_kernel_init
 from hmt_jax.models.conv import ConvBNAct, DoubleConv
 from hmt_jax.models.swin import PatchMerging, SwinTransformerBlock
@@ -130,6 +130,20 @@ class HMTConfig:
             raise ValueError(f"unknown HMT preset {name!r}; choose from {sorted(PRESETS)}")
         # The input sizes are hmt_jax.config's, so a Config knows them without building a model.
         return cls(**{"image_size": PRESET_IMAGE_SIZE[name], **presets[name], **overrides})
+
+    @classmethod
+    def from_config(cls, model) -> HMTConfig:
+        """From a run's network part (``hmt_jax.config.ModelConfig``, ``Config.model``): its
+        preset, with the part's input, scan, SSM sizes (None: the preset's) and ablations."""
+        preset = cls.preset(model.preset)
+        return preset.replace(
+            d_state=model.d_state or preset.d_state,
+            ssm_expand=model.ssm_expand or preset.ssm_expand,
+            in_channels=model.in_channels,
+            image_size=model.image_size,
+            scan_impl=model.scan_impl,
+            **{f: getattr(model, f) for f in ABLATIONS},
+        )
 
 
 class HMTStage(nnx.Module):

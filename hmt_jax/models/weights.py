@@ -256,7 +256,7 @@ def weights_config(arch: GRConvNetArch, **overrides):
     )
     values.setdefault("image_size", 224)
     # A released network's grasps rank as its reference ranks them, whatever the dataset's
-    # default (the embedded sets rank by slack: hmt_jax.config.Config.rank).
+    # default (the embedded sets rank by slack: hmt_jax.config.Config.eval.rank).
     values.setdefault("rank", "quality")
     try:
         return Config.for_dataset(overrides.get("dataset") or "synthetic_grasp", **values)
@@ -279,21 +279,24 @@ def resolve_init_weights(config):
     saved config rebuilds the network without the file. Raises :class:`WeightsFileError`
     when the file's input channels are not those of ``--modality`` or its channel size not
     an explicit ``--channel-size``."""
-    wf = read_weights(config.init_weights)
+    wf = read_weights(config.optim.init_weights)
     arch = grconvnet_architecture(wf)
     try:
         check_grconvnet_matches(
-            arch, wf.path, in_channels=config.in_channels, channel_size=config.channel_size
+            arch,
+            wf.path,
+            in_channels=config.model.in_channels,
+            channel_size=config.model.channel_size,
         )
     except WeightsFileError as e:
         raise WeightsFileError(
-            f"--init-weights {e} (--modality {config.modality}, --channel-size "
-            f"{config.channel_size or 'from the file'})"
+            f"--init-weights {e} (--modality {config.model.modality}, --channel-size "
+            f"{config.model.channel_size or 'from the file'})"
         ) from None
     return config.replace(
         channel_size=arch.channel_size,
-        dropout=arch.dropout if config.dropout is None else config.dropout,
-        init_weights=str(Path(config.init_weights).expanduser().resolve()),
+        dropout=arch.dropout if config.model.dropout is None else config.model.dropout,
+        init_weights=str(Path(config.optim.init_weights).expanduser().resolve()),
     )
 
 

@@ -299,9 +299,9 @@ def load_model(checkpoint: str | Path, config=None, step: int | None = None):
         step,
         lambda s: manager.restore(s, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"],
     )
-    saved = Config(**meta["config"])
+    saved = Config.create(**meta["config"])
     if config is not None:
-        saved = config.replace(**{f: getattr(saved, f) for f in NETWORK_FIELDS})
+        saved = config.replace(**{f: saved.get(f) for f in NETWORK_FIELDS})
     graphdef, state = init_state(saved)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
     restored, _ = restore_or_explain(
@@ -349,7 +349,7 @@ def _network_differences(manager, step: int, config) -> list[str]:
         saved = {f: meta["config"][f] for f in NETWORK_FIELDS if f in meta["config"]}
     except Exception:  # noqa: BLE001 - a checkpoint without the config: nothing to compare
         return []
-    want = {f: getattr(config, f) for f in NETWORK_FIELDS}
+    want = {f: config.get(f) for f in NETWORK_FIELDS}
     return config_differences(saved, want, ignore=set(want) - set(saved))
 
 

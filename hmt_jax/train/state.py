@@ -7,8 +7,6 @@ of a fresh (model, optimiser) pair; ``parameter_shapes`` -> {path: shape}, trace
 
 from __future__ import annotations
 
-import dataclasses
-
 import optax
 from flax import nnx
 
@@ -16,31 +14,18 @@ from hmt_jax.config import Config
 
 
 def build_model(config: Config, *, rngs: nnx.Rngs) -> nnx.Module:
-    """The network named by ``config.model`` for ``config``'s input channels and size."""
-    if config.model == "hmt":
+    """The network named by ``config.model.name`` for ``config``'s input channels and size."""
+    if config.model.name == "hmt":
         from hmt_jax.models.hmt import HMT, HMTConfig
 
-        preset = HMTConfig.preset(config.preset)
-        mcfg = dataclasses.replace(
-            preset,
-            d_state=config.d_state or preset.d_state,
-            ssm_expand=config.ssm_expand or preset.ssm_expand,
-            in_channels=config.in_channels,
-            image_size=config.image_size,
-            scan_impl=config.scan_impl,
-            use_cnn=config.use_cnn,
-            use_transformer=config.use_transformer,
-            use_mamba=config.use_mamba,
-            use_skips=config.use_skips,
-        )
-        return HMT(mcfg, rngs=rngs)
+        return HMT(HMTConfig.from_config(config.model), rngs=rngs)
     from hmt_jax.models.grconvnet import build_baseline
 
     return build_baseline(
-        config.model,
-        config.in_channels,
-        channel_size=config.channel_size,
-        dropout=config.dropout,
+        config.model.name,
+        config.model.in_channels,
+        channel_size=config.model.channel_size,
+        dropout=config.model.dropout,
         rngs=rngs,
     )
 
@@ -54,19 +39,19 @@ def parameter_shapes(config: Config) -> dict[str, tuple]:
 
 
 def learning_rate(config: Config, total_steps: int | None = None):
-    """Adam's step size: ``config.lr`` throughout ("constant", the paper's protocol), or
-    "cosine": a linear warm-up over the first 5% of ``total_steps`` to ``config.lr``, then a
+    """Adam's step size: ``config.optim.lr`` throughout ("constant", the paper's protocol), or
+    "cosine": a linear warm-up over the first 5% of ``total_steps`` to ``config.optim.lr``, then a
     cosine decay to 1% of it at ``total_steps``. Without ``total_steps`` (restoring a
     checkpoint, where only the optimiser state's structure matters) a one-step schedule."""
-    if config.lr_schedule == "constant":
-        return config.lr
+    if config.optim.lr_schedule == "constant":
+        return config.optim.lr
     total = max(1, total_steps or 1)
     return optax.warmup_cosine_decay_schedule(
         init_value=0.0,
-        peak_value=config.lr,
+        peak_value=config.optim.lr,
         warmup_steps=max(1, total // 20),
         decay_steps=max(2, total),
-        end_value=0.01 * config.lr,
+        end_value=0.01 * config.optim.lr,
     )
 
 

@@ -203,30 +203,30 @@ def _setup(config: Config, workdir: Path, data) -> tuple[_Fold, Any]:
     """-> the fold's fixed parts and a freshly initialised (replicated) state."""
     mesh = parallel.make_mesh()
     n_proc = jax.process_count()
-    if config.batch_size % (len(mesh.local_devices) * n_proc):
+    if config.optim.batch_size % (len(mesh.local_devices) * n_proc):
         raise ValueError(
-            f"--batch-size {config.batch_size} must be a multiple of the {len(mesh.devices)} "
+            f"--batch-size {config.optim.batch_size} must be a multiple of the {len(mesh.devices)} "
             "devices it is sharded over"
         )
-    steps_per_epoch = data.train_size // config.batch_size
-    if config.max_steps_per_epoch:
-        steps_per_epoch = min(steps_per_epoch, config.max_steps_per_epoch)
+    steps_per_epoch = data.train_size // config.optim.batch_size
+    if config.optim.max_steps_per_epoch:
+        steps_per_epoch = min(steps_per_epoch, config.optim.max_steps_per_epoch)
     if steps_per_epoch < 1:
         raise ValueError(
             f"training split has {data.train_size} examples, fewer than one batch of "
-            f"{config.batch_size}"
+            f"{config.optim.batch_size}"
         )
-    total_steps = steps_per_epoch * config.epochs
+    total_steps = steps_per_epoch * config.optim.epochs
     graphdef, state = init_state(config, config.seed, total_steps)
-    if config.init_weights:
+    if config.optim.init_weights:
         from hmt_jax.models.weights import init_from_weights
 
-        state = init_from_weights(graphdef, state, config.init_weights)
+        state = init_from_weights(graphdef, state, config.optim.init_weights)
     primary = jax.process_index() == 0
     if primary:
         remove_unfinished_saves(workdir / "checkpoints", workdir / "best")
     parallel.barrier("trainer.cleanup")
-    latest, best = run_managers(workdir, config.keep_checkpoints)
+    latest, best = run_managers(workdir, config.optim.keep_checkpoints)
     fold = _Fold(
         config=config,
         workdir=workdir,
@@ -234,7 +234,8 @@ def _setup(config: Config, workdir: Path, data) -> tuple[_Fold, Any]:
         mesh=mesh,
         graphdef=graphdef,
         train_step=jax.jit(
-            make_train_step(graphdef, config.loss, config.width_weight), donate_argnums=0
+            make_train_step(graphdef, config.optim.loss, config.optim.width_weight),
+            donate_argnums=0,
         ),
         predict=jax.jit(make_predict_fn(graphdef)),
         latest=latest,
@@ -256,7 +257,9 @@ def _restore_or_init(fold: _Fold, state):
     fresh state at step 0 (progress: the epoch's sums so far and the non-finite streak).
     Also drops what a resumed run will redo (metrics and checkpoints past the restored step)
     and opens the TensorBoard writer."""
-    train_iter = fold.data.train_iterator(num_epochs=fold.config.epochs, seed=fold.config.seed)
+    train_iter = fold.data.train_iterator(
+        num_epochs=fold.config.optim.epochs, seed=fold.config.seed
+    )
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
     restored = restore_newest_intact(
         fold.latest,
@@ -300,7 +303,7 @@ def _evaluate(fold: _Fold, state) -> EvalResult:
         def predict_fn(image):
             return fold.predict(local, image)
 
-        pad = config.eval_batch_size
+        pad = config.eval.eval_batch_size
     result = evaluate_config(
         predict_fn,
         # Every batch padded to the full size: one compiled shape for the whole evaluation.
@@ -312,7 +315,7 @@ def _evaluate(fold: _Fold, state) -> EvalResult:
 
 def _eval_batch(config: Config, mesh) -> int:
     n = len(mesh.devices)
-    return -(-config.eval_batch_size // n) * n
+    return -(-config.eval.eval_batch_size // n) * n
 
 
 def _best_accuracy(workdir: Path) -> float | None:
@@ -353,7 +356,7 @@ def _end_epoch(fold: _Fold, state, step: int, acc: _Epoch, bar) -> dict:
     }
     loss = record["train_loss"]
     bar.write(
-        f"epoch {epoch}/{fold.config.epochs}: "
+        f"epoch {epoch}/{fold.config.optim.epochs}: "
         + ("loss -" if loss is None else f"loss {loss:.4f}")
         + f"  val grasp accuracy {100 * result.accuracy:.2f}% "
         f"({record['val_correct']}/{result.count})"
@@ -386,7 +389,7 @@ def _diverged(fold: _Fold, step: int, bad: int) -> NonFiniteLossError:
             f"after step {min(kept, first - 1)})"
         )
     return NonFiniteLossError(
-        f"{what}; {kept_text}; lower --lr (now {fold.config.lr:g}) or check the data"
+        f"{what}; {kept_text}; lower --lr (now {fold.config.optim.lr:g}) or check the data"
     )
 
 
@@ -430,27 +433,30 @@ def _train_loop(fold: _Fold, state, step: int, train_iter, progress: dict, *, on
             batch = {"image": batch["image"], "target": batch["target"]}
             t0 = time.perf_counter()
             state, out = fold.train_step(state, parallel.shard_batch(batch, fold.mesh))
-            finite = acc.add(out, config.batch_size)
+            finite = acc.add(out, config.optim.batch_size)
             raise_save_errors(fold.latest, fold.best)  # a failed background save stops now
             step += 1
             consecutive_bad = 0 if finite else consecutive_bad + 1
             # An epoch's worth of skipped steps in a row (at most the setting's) is no bad
             # batch but a model that no longer computes: going on would end the run with
             # exit 0 and the model of the step before as its result.
-            if consecutive_bad >= min(config.max_consecutive_nonfinite, fold.steps_per_epoch):
+            if consecutive_bad >= min(config.optim.max_consecutive_nonfinite, fold.steps_per_epoch):
                 finish_saves(fold.latest, fold.best)
                 raise _diverged(fold, step, consecutive_bad)
             bar.set_postfix(
                 loss=f"{float(out['loss']):.4f}",
-                img_s=f"{config.batch_size / max(time.perf_counter() - t0, 1e-9):.1f}",
-                epoch=f"{math.ceil(step / fold.steps_per_epoch)}/{config.epochs}",
+                img_s=f"{config.optim.batch_size / max(time.perf_counter() - t0, 1e-9):.1f}",
+                epoch=f"{math.ceil(step / fold.steps_per_epoch)}/{config.optim.epochs}",
             )
             bar.update(1)
             if step % fold.steps_per_epoch == 0:
                 report = _end_epoch(fold, state, step, acc, bar)
                 acc = _Epoch()
                 save_latest()
-            elif config.checkpoint_every_steps and step % config.checkpoint_every_steps == 0:
+            elif (
+                config.optim.checkpoint_every_steps
+                and step % config.optim.checkpoint_every_steps == 0
+            ):
                 save_latest()
             if on_step is not None:
                 on_step(step, fold.latest)
@@ -489,10 +495,10 @@ def train_fold(
     if fold.best.latest_step() is None:
         raise NonFiniteLossError(
             f"every training step was non-finite ({step} steps): nothing was learned and no "
-            f"best checkpoint saved; lower --lr (now {config.lr}) or check the data"
+            f"best checkpoint saved; lower --lr (now {config.optim.lr}) or check the data"
         )
     if report is None:  # resumed a finished run: evaluate the final state once more
-        report = {**_evaluate(fold, state).summary(), "epoch": config.epochs, "step": step}
+        report = {**_evaluate(fold, state).summary(), "epoch": config.optim.epochs, "step": step}
     report["best_val_accuracy"] = _best_accuracy(workdir)
     report["skipped_nonfinite_per_epoch"] = _skipped_per_epoch(workdir)
     report["split"] = data.split_report
@@ -512,7 +518,7 @@ def train_and_evaluate(
     checkpoint (``TrainingInterrupted``). ``on_step``: see ``train_fold``.
     """
     parallel.maybe_initialize_distributed()
-    if config.init_weights:  # the file's channel size and dropout, before comparing settings
+    if config.optim.init_weights:  # the file's channel size and dropout, before comparing settings
         from hmt_jax.models.weights import resolve_init_weights
 
         config = resolve_init_weights(config)
@@ -534,9 +540,9 @@ def _train_folds(config: Config, workdir: Path, *, on_step, stop) -> dict:
         if jax.process_index() == 0:
             atomic_write_text(workdir / "config.json", json.dumps(config.to_dict(), indent=2))
 
-    folds = [config.fold] if config.fold is not None else list(range(config.folds))
+    folds = [config.data.fold] if config.data.fold is not None else list(range(config.data.folds))
     run = functools.partial(train_fold, on_step=on_step, stop=stop, on_restored=write_config)
-    if config.folds == 1:
+    if config.data.folds == 1:
         data = make_task(config, workdir=workdir)
         return run(config, workdir, data)
     reports = []

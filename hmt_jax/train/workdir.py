@@ -10,7 +10,7 @@
   training state (checkpoints, a report) and a setting differs, resuming would silently
   continue the old run, so it is refused naming every differing field, unless the caller
   allows the change (``train.py --allow-changed-config``). Settings that do not change what
-  is computed (``RESUMABLE_CHANGES``: paths, workers, checkpoint cadence) may always change.
+  is computed (``RESUMABLE_FIELDS``: paths, workers, checkpoint cadence) may always change.
 
 ``truncate_metrics`` drops the ``metrics.jsonl`` rows past the step a run resumes from, so
 that a rerun does not append a second copy of the epochs after its checkpoint.
@@ -19,7 +19,6 @@ that a rerun does not append a second copy of the epochs after its checkpoint.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import datetime
 import json
 import os
@@ -29,7 +28,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from hmt_jax.cli import UserError
-from hmt_jax.config import Config
+from hmt_jax.config import DEFAULTS, FIELDS, RESUMABLE_FIELDS, Config
 from hmt_jax.files import atomic_write_text
 
 try:
@@ -38,18 +37,6 @@ except ImportError:  # not POSIX: no lock (documented in docs/reliability.md)
     fcntl = None
 
 LOCK_NAME = ".lock"
-# Fields that change how a run is carried out, not what it computes: where the data lives,
-# how it is read, how often checkpoints are kept, the evaluation batch (every image is scored
-# alone), and which fold of the same protocol a command trains (each in its own folder).
-RESUMABLE_CHANGES = (
-    "data_dir",
-    "manual_dir",
-    "num_workers",
-    "checkpoint_every_steps",
-    "keep_checkpoints",
-    "eval_batch_size",
-    "fold",
-)
 # What makes a folder hold a run that a new command would resume (fold folders included).
 _RUN_STATE = ("checkpoints/*", "best/*", "report.json", "metrics.jsonl")
 
@@ -73,11 +60,7 @@ def config_differences(saved: dict, want: Config | dict, ignore=()) -> list[str]
     field's default, so adding a setting does not make every earlier run look changed.
     """
     want = want.to_dict() if isinstance(want, Config) else dict(want)
-    defaults = {
-        f.name: f.default
-        for f in dataclasses.fields(Config)
-        if f.default is not dataclasses.MISSING
-    }
+    defaults = DEFAULTS
     saved, want = _json(saved), _json(want)
     out = []
     for k in sorted(set(saved) | set(want)):
@@ -112,7 +95,7 @@ def check_resumable(workdir: Path, config: Config, allow_changed: bool = False) 
             f"{path}: unreadable ({e}); cannot tell which settings the run in {workdir} used: "
             "repair or delete that file, or choose another --workdir"
         ) from None
-    diff = config_differences(saved, config, ignore=RESUMABLE_CHANGES)
+    diff = config_differences(saved, config, ignore=RESUMABLE_FIELDS)
     if diff and not allow_changed:
         raise ConfigChangedError(
             f"{workdir} holds a run with other settings ({'; '.join(diff)}): rerun with its "
@@ -152,7 +135,7 @@ def _check_same_network(workdir: Path, saved: dict, config: Config) -> None:
 
 
 def _not(fields) -> set[str]:
-    return {f.name for f in dataclasses.fields(Config)} - set(fields)
+    return set(FIELDS) - set(fields)
 
 
 class WorkdirLock:
@@ -270,7 +253,6 @@ def truncate_metrics(workdir: Path, step: int) -> int:
 
 
 __all__ = [
-    "RESUMABLE_CHANGES",
     "ConfigChangedError",
     "WorkdirBusyError",
     "WorkdirLock",
