@@ -185,6 +185,27 @@ def _masks_for(task, indices, source=None) -> dict[int, np.ndarray] | None:
     return out
 
 
+def _on_object(masks, index: int, d) -> bool | None:
+    """Whether detection ``d``'s centre lies on an object of scene ``index``'s mask (None: no
+    masks, or no detection)."""
+    if masks is None or np.isnan(d[0]):
+        return None
+    mask = masks[index]
+    r, c = (int(np.clip(v, 0, s - 1)) for v, s in zip(d[:2], mask.shape, strict=True))
+    return bool(mask[r, c] > 0)
+
+
+def _score_target_maps(hits: dict, gt_points, gt_count, shape, match: dict) -> None:
+    """Adds to ``hits[quality]`` the successes of each quality drawing's perfect maps of the
+    batch, scored as one batch of predictions."""
+    from hmt_jax.grasp.metric import score_predictions
+    from hmt_jax.grasp.targets import training_targets
+
+    for quality in hits:
+        perfect = training_targets(gt_points, gt_count, shape, quality=quality)
+        hits[quality] += int(score_predictions(perfect, gt_points, gt_count, **match)[0].sum())
+
+
 def diagnose_split(
     fwd,
     task,
@@ -221,11 +242,8 @@ def diagnose_split(
         q, angle, width = maps_from_prediction(pred)
         masks = _masks_for(task, batch["index"][valid])
         gt_points, gt_count = batch["gt_points"][valid], batch["gt_count"][valid]
-        for quality in target_hits if target_maps else ():
-            # Each drawing's perfect maps of the batch, scored as one batch of predictions.
-            perfect = training_targets(gt_points, gt_count, pred.shape[1:3], quality=quality)
-            hits = score_predictions(perfect, gt_points, gt_count, **match)[0]
-            target_hits[quality] += int(hits.sum())
+        if target_maps:
+            _score_target_maps(target_hits, gt_points, gt_count, pred.shape[1:3], match)
         for i in np.flatnonzero(valid):
             n = int(batch["gt_count"][i])
             gt = batch["gt_points"][i][:n]
@@ -238,13 +256,9 @@ def diagnose_split(
             d = det[i, 0]
             openings.append(nearest_label_opening(d, gt))
             successes.append(bool(success[i]))
-            on = None
-            if masks is not None and not np.isnan(d[0]):
-                mask = masks[int(batch["index"][i])]
-                r, c = (int(np.clip(v, 0, s - 1)) for v, s in zip(d[:2], mask.shape, strict=True))
-                on = bool(mask[r, c] > 0)
-                on_object += on
-                with_mask += 1
+            on = _on_object(masks, int(batch["index"][i]), d)
+            if on is not None:
+                on_object, with_mask = on_object + on, with_mask + 1
             cause = (
                 "success"
                 if success[i]

@@ -102,6 +102,32 @@ def polygon_pixels_reference(points, shape=None) -> tuple[np.ndarray, np.ndarray
     return (rr + int(r0)).astype(np.int64), (cc + int(c0)).astype(np.int64)
 
 
+def _include_vertices(X, y0, lo, hi, irregular):
+    """Pixels within ``VERTEX_EPS`` of a vertex are in regardless of the crossing count: the
+    runs ``lo, hi`` (P, R) widened to each such vertex column (``X``: (V, P, 1) vertex columns,
+    ``y0``: (V, P, R) vertex rows minus the rows), and ``irregular`` where a vertex lies
+    apart from its row's run. -> (lo, hi, irregular)."""
+    eps = VERTEX_EPS
+    vx = np.rint(X)  # (V, P, 1)
+    dx = X - vx
+    on_col = (-eps < dx) & (dx < eps)
+    if not on_col.any():
+        return lo, hi, irregular
+    on_vertex = on_col & (-eps < y0) & (y0 < eps)  # (V, P, R)
+    for i in range(X.shape[0]):
+        sel = on_vertex[i]
+        if not sel.any():
+            continue
+        v = np.broadcast_to(vx[i], sel.shape)
+        empty = lo > hi
+        near = (v >= lo - 1) & (v <= hi + 1)
+        irregular = irregular | (sel & ~empty & ~near)
+        upd = sel & (empty | near)
+        lo = np.where(upd, np.minimum(lo, v), lo)
+        hi = np.where(upd, np.maximum(hi, v), hi)
+    return lo, hi, irregular
+
+
 def row_spans_literal(points, rows, width: int | None = None):
     """Columns ``[lo, hi]`` of each polygon's pixels on given rows, by skimage's crossing rule.
 
@@ -165,24 +191,7 @@ def row_spans_literal(points, rows, width: int | None = None):
     irregular |= both & (np.maximum(r_lo, l_lo) > np.minimum(r_hi, l_hi) + 1)
     lo = np.minimum(r_lo, l_lo)
     hi = np.maximum(r_hi, l_hi)
-    # Pixels within 1e-12 of a vertex are in regardless of the crossing count.
-    eps = VERTEX_EPS
-    vx = np.rint(X)  # (V, P, 1)
-    dx = X - vx
-    on_col = (-eps < dx) & (dx < eps)
-    if on_col.any():
-        on_vertex = on_col & (-eps < y0) & (y0 < eps)  # (V, P, R)
-        for i in range(nv):
-            sel = on_vertex[i]
-            if not sel.any():
-                continue
-            v = np.broadcast_to(vx[i], sel.shape)
-            empty = lo > hi
-            near = (v >= lo - 1) & (v <= hi + 1)
-            irregular |= sel & ~empty & ~near
-            upd = sel & (empty | near)
-            lo = np.where(upd, np.minimum(lo, v), lo)
-            hi = np.where(upd, np.maximum(hi, v), hi)
+    lo, hi, irregular = _include_vertices(X, y0, lo, hi, irregular)
     lo = np.maximum(lo, 0.0)
     if width is not None:
         hi = np.minimum(hi, width - 1.0)

@@ -14,6 +14,7 @@ Only the wall-clock timings differ between runs.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -301,6 +302,33 @@ def num_scenes(config: SimConfig, num_objects_in_set: int) -> int:
     return config.scenes
 
 
+def _scene_records(config: SimConfig, policy, jobs, workers: int, describe: dict):
+    """Yields each job's scene record: in this process (``workers`` 1; ``describe`` becomes
+    the policy's own description) or from a pool of ``workers`` spawned processes."""
+    if workers == 1:
+        worker = Worker(config, policy)
+        describe.clear()
+        describe.update(worker.policy.describe())
+        try:
+            for job in jobs:
+                yield worker.run_scene(*job)
+        finally:
+            worker.close()
+        return
+    if config.policy not in ("random", "analytic") and not Path(config.policy).exists():
+        raise FileNotFoundError(f"--policy {config.policy}: no such file or folder")
+    ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold JAX
+    pool = ctx.Pool(workers, initializer=_init_worker, initargs=(config,))
+    try:
+        yield from pool.imap(_run_in_worker, jobs)
+        pool.close()
+    except BaseException:  # an interrupt, or the caller closing this generator
+        pool.terminate()
+        raise
+    finally:
+        pool.join()  # reaped workers' CPU time shows in RUSAGE_CHILDREN
+
+
 def run(
     config: SimConfig,
     *,
@@ -358,28 +386,9 @@ def run(
             finish(partial=True)  # what finished survives an interrupt or a crash
 
     try:
-        if workers == 1:
-            worker = Worker(config, policy)
-            describe = worker.policy.describe()
-            try:
-                for job in jobs:
-                    collect(worker.run_scene(*job))
-            finally:
-                worker.close()
-        else:
-            if config.policy not in ("random", "analytic") and not Path(config.policy).exists():
-                raise FileNotFoundError(f"--policy {config.policy}: no such file or folder")
-            ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold JAX
-            pool = ctx.Pool(workers, initializer=_init_worker, initargs=(config,))
-            try:
-                for rec in pool.imap(_run_in_worker, jobs):
-                    collect(rec)
-                pool.close()
-            except BaseException:
-                pool.terminate()
-                raise
-            finally:
-                pool.join()  # reaped workers' CPU time shows in RUSAGE_CHILDREN
+        with contextlib.closing(_scene_records(config, policy, jobs, workers, describe)) as recs:
+            for rec in recs:
+                collect(rec)
     except KeyboardInterrupt:
         bar.close()
         if out is not None and scene_records:
