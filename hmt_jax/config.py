@@ -182,12 +182,7 @@ def add_config_flags(parser, fields, help: dict[str, str] | None = None) -> None
     (``help`` overrides it per field). The flags default to None (not given: the dataset's
     default, ``Config.for_dataset``); a True-by-default bool ``use_<part>`` becomes
     ``--no-<part>``, and the zoom pair ``--zoom LO HI``."""
-    types = {
-        flat: next(
-            f.type for f in dataclasses.fields(PARTS[part] if part else Config) if f.name == attr
-        )
-        for flat, (part, attr) in FIELDS.items()
-    }
+    types = {flat: f.type for flat, (_, f) in _FIELDS.items()} | {"seed": "int"}
     for name in fields:
         if name not in types:
             raise ValueError(f"add_config_flags: {name!r} is not a Config field")
@@ -392,46 +387,37 @@ class EvalConfig:
 
 
 PARTS = {"data": DataConfig, "model": ModelConfig, "optim": OptimConfig, "eval": EvalConfig}
-# Every setting by its flat name (a flag's, a saved config.json's key) -> (part, attribute).
-# The flat names are the parts' attributes, except the network's name: ``--model``.
-FIELDS = {
-    ("model" if (part, f.name) == ("model", "name") else f.name): (part, f.name)
-    for part, cls in PARTS.items()
-    for f in dataclasses.fields(cls)
-}
-FIELDS["seed"] = (None, "seed")
-_META = {
-    flat: next(f for f in dataclasses.fields(PARTS[part]) if f.name == attr).metadata
-    for flat, (part, attr) in FIELDS.items()
-    if part is not None
-}
-_ONLY = {f: m["only"] for f, m in _META.items() if m.get("only")}
+
+
+def _flat(attr: str) -> str:
+    """A part attribute's flat name: its own, except the network's ``name``: ``model``."""
+    return "model" if attr == "name" else attr
+
+
+# Every setting by its flat name (a flag's, a saved config.json's key) -> its part's field.
+_FIELDS = {_flat(f.name): (part, f) for part, cls in PARTS.items() for f in dataclasses.fields(cls)}
+# flat name -> (part, attribute); the seed is Config's own.
+FIELDS = {flat: (part, f.name) for flat, (part, f) in _FIELDS.items()} | {"seed": (None, "seed")}
+_ONLY = {flat: f.metadata["only"] for flat, (_, f) in _FIELDS.items() if f.metadata.get("only")}
 # Each setting's declared default (None where the part resolves it, e.g. image_size): what a
 # saved config written before a setting existed is read as.
-DEFAULTS = {
-    flat: next(f.default for f in dataclasses.fields(PARTS[part]) if f.name == attr)
-    for flat, (part, attr) in FIELDS.items()
-    if part is not None
-}
-DEFAULTS["seed"] = 0
+DEFAULTS = {flat: f.default for flat, (_, f) in _FIELDS.items()} | {"seed": 0}
 # Derived from the parts, not kept by hand:
 ABLATIONS = tuple(f for f, net in _ONLY.items() if f.startswith("use_"))  # --no-cnn, ...
 SSM_FIELDS = tuple(f for f, net in _ONLY.items() if net == "hmt" and f not in ABLATIONS)
 # The network's fields: a checkpoint's own, whatever config evaluates it.
 NETWORK_FIELDS = tuple(
-    "model" if f.name == "name" else f.name
-    for f in dataclasses.fields(ModelConfig)
-    if f.name != "scan_impl"
+    _flat(f.name) for f in dataclasses.fields(ModelConfig) if f.name != "scan_impl"
 )
 # What a resumed run may change (train.workdir): how a run is carried out, not what it computes.
-RESUMABLE_FIELDS = tuple(f for f, m in _META.items() if m.get("resumable"))
+RESUMABLE_FIELDS = tuple(flat for flat, (_, f) in _FIELDS.items() if f.metadata.get("resumable"))
 
 
 def _check_part(part) -> None:
     """The checks every part's fields share: finite floats, fixed choices, lower bounds, and
     the strictly positive scales; each error names the flag."""
     for f in dataclasses.fields(part):
-        flat, value = ("model" if f.name == "name" else f.name), getattr(part, f.name)
+        flat, value = _flat(f.name), getattr(part, f.name)
         # NaN passes every comparison below unnoticed (and trains a NaN model).
         if isinstance(value, float) and not math.isfinite(value):
             raise ValueError(f"{_flag(flat)} {value}: must be a finite number")
