@@ -45,7 +45,7 @@ fi
 log "pytest (HMT_PALLAS_INTERPRET=$INTERPRET)"
 # no -x: one device call should report every failure, not the first one
 HMT_PALLAS_INTERPRET=$INTERPRET timeout 300 python -m pytest -q -rfEs -p no:cacheprovider \
-  tests/test_selective_scan_pallas.py tests/test_selective_scan.py tests/test_cross_scan.py \
+  tests/ops/test_selective_scan_pallas.py tests/ops/test_selective_scan.py tests/ops/test_cross_scan.py \
   > "$OUT/pytest.txt" 2>&1
 log "pytest rc=$? ($(tail -1 "$OUT/pytest.txt"))"
 

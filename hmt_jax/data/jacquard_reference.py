@@ -20,7 +20,7 @@ as its ``evaluate.py`` uses it (no augmentation: rotation 0, zoom 1), for ``eval
   ``get_gtbb`` applies, each of which truncates the corners to integers.
 
 The input equals the reference's bit for bit on the recorded views
-(``tests/fixtures/grconvnet_pretrained_0.npz``; tests/test_pretrained_eval.py).
+(``tests/fixtures/grconvnet_pretrained_0.npz``; tests/evaluate/test_pretrained_eval.py).
 """
 
 from __future__ import annotations

@@ -214,7 +214,7 @@ def _batch_split(call, arg_bdims, out_bdims):
     all-gathers for a batch-sharded scan on two CPU devices). custom_partitioning tells it
     that the kernel runs per batch shard: operands keep their batch sharding, every other
     dimension is replicated. On one device, ``call`` itself. (``jax.export`` lowers the
-    wrapper to the plain custom call: tests/test_export_hmt.py checks it on two devices.)
+    wrapper to the plain custom call: tests/deploy/test_export_hmt.py checks it on two devices.)
     """
     if jax.device_count() == 1:
         return call

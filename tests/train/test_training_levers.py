@@ -22,7 +22,7 @@ from hmt_jax.figures import curves_figure, learning_curve_figure
 from hmt_jax.grasp.geometry import grasp_to_points
 from hmt_jax.models.loss import grasp_loss, grasp_loss_terms
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _smooth_l1(d):

@@ -159,7 +159,7 @@ def test_load_script(tmp_path, monkeypatch):
 def _model_bench():
     from pathlib import Path
 
-    return bench.load_script(Path(__file__).parents[1] / "benchmarks" / "model_bench.py")
+    return bench.load_script(Path(__file__).parents[2] / "benchmarks" / "model_bench.py")
 
 
 def test_model_bench_breakdown_variant_and_table():

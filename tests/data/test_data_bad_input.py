@@ -13,7 +13,7 @@ import pytest
 
 from hmt_jax.data import build_summary, prepare, raw
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture

@@ -136,7 +136,7 @@ def test_modalities_and_config_objects(data_dir, modality, channels):
 def test_object_wise_and_k_fold_tasks(tmp_path):
     from pathlib import Path
 
-    manual = Path(__file__).resolve().parents[1] / "data" / "jacquard" / "dummy_data"
+    manual = Path(__file__).resolve().parents[2] / "data" / "jacquard" / "dummy_data"
     folds = [
         make_task(
             dataset="jacquard",

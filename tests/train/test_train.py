@@ -18,7 +18,7 @@ import pytest
 from hmt_jax.config import Config
 from hmt_jax.testing import needs_cxx, train_with_signal, two_cpu_devices_env
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -235,7 +235,7 @@ print("OK")
 
 
 # The C++ kernel runs per batch shard (custom_partitioning); the plain-XLA scans' data
-# parallelism is tests/test_multihost.py's (two processes against one with two devices).
+# parallelism is tests/train/test_multihost.py's (two processes against one with two devices).
 @needs_cxx
 @pytest.mark.parametrize("scan_impl", ["native"])
 def test_two_devices_equal_one_device(scan_impl):

@@ -1,6 +1,6 @@
 """Selective scan: every implementation against the mamba fixtures and against ``reference``.
 
-The Pallas kernel is tested separately (tests/test_selective_scan_pallas.py) because its
+The Pallas kernel is tested separately (tests/ops/test_selective_scan_pallas.py) because its
 interpreter is slow; here the XLA implementations and the C++ ``native`` kernel get the full
 sweep (``native`` is left out, with the reason, only where no C++ compiler is installed:
 test_native_kernel_builds fails if one is and the build does not work).
@@ -368,7 +368,7 @@ def test_native_ab_benchmark_runs(tmp_path):
     copy = tmp_path / "copy.cc"
     copy.write_text(SOURCE.read_text())
     out = tmp_path / "ab.json"
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "native_ab.py"
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "native_ab.py"
     cmd = [sys.executable, str(script), str(SOURCE), str(copy), "--stage", "4", "--repeats", "2"]
     proc = subprocess.run(cmd + ["--json", str(out)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]

@@ -2,7 +2,7 @@
 done and loses nothing silently (docs/reliability.md lists them with these tests).
 
 Training runs use the tiny preset on the 48-scene ``smoke`` config with the flags of the
-resume test in tests/test_train.py (2 epochs of 3 steps), so that they share its compiled
+resume test in tests/train/test_train.py (2 epochs of 3 steps), so that they share its compiled
 programs through the persistent compilation cache.
 """
 

@@ -17,7 +17,7 @@ from flax import nnx
 
 from hmt_jax.tools.bench import load_script
 
-profile_step = load_script(Path(__file__).parents[1] / "benchmarks" / "profile_step.py")
+profile_step = load_script(Path(__file__).parents[2] / "benchmarks" / "profile_step.py")
 
 
 class Tiny(nnx.Module):
