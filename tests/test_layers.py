@@ -92,7 +92,8 @@ def _reachable(graph, start: str) -> set[str]:
 # docs/architecture.md, "Package layers": bottom to top; a module's row is that of the longest
 # prefix listed.
 ROWS = (
-    ("base", ("hmt_jax.config", "hmt_jax.cli", "hmt_jax.files", "hmt_jax.parallel")),
+    ("base", ("hmt_jax.config", "hmt_jax.levers", "hmt_jax.cli", "hmt_jax.files",
+              "hmt_jax.parallel")),
     ("grasps", ("hmt_jax.grasp",)),
     ("network", ("hmt_jax.models", "hmt_jax.ops")),
     ("robot side", ("hmt_jax.deploy",)),

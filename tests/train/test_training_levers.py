@@ -188,11 +188,8 @@ def test_curve_figures():
 
 
 def test_every_lever_is_a_valid_config():
-    spec = importlib.util.spec_from_file_location(
-        "train_levers", REPO / "benchmarks" / "train_levers.py"
-    )
-    levers = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(levers)
+    from hmt_jax import levers
+
     for name in levers.LEVERS:
         cfg = levers.lever_config(name, 1)
         assert cfg.seed == 1 and cfg.data.dataset == "synthetic_grasp"
