@@ -103,12 +103,11 @@ ROWS = (
     ("commands", ("hmt_jax.experiments", "hmt_jax.tools", "hmt_jax.testing", "hmt_jax")),
 )  # fmt: skip
 # The imports that go up a row today, each inside the function that needs it (the
-# architecture doc names them): loading a checkpoint from the robot side and from a weights
-# file, and the physics-labelled dataset driving the simulator.
+# architecture doc names them): loading a checkpoint from the robot side, and the
+# physics-labelled dataset driving the simulator.
 UPWARD = {
     ("hmt_jax.deploy.export", "hmt_jax.train.checkpoints"),
     ("hmt_jax.deploy.predictor", "hmt_jax.train.checkpoints"),
-    ("hmt_jax.models.weights", "hmt_jax.train.checkpoints"),
     ("hmt_jax.data.sim_grasp", "hmt_jax.sim.camera"),
     ("hmt_jax.data.sim_grasp", "hmt_jax.sim.gripper"),
     ("hmt_jax.data.sim_grasp", "hmt_jax.sim.policies"),

@@ -100,8 +100,8 @@ def export_model(
     ``platforms`` must be ``("cpu",)``, and the loading process builds the kernel with its
     C++ compiler (``load_exported`` does).
     """
+    from hmt_jax.models.common import check_finite_model
     from hmt_jax.ops import IMPLS
-    from hmt_jax.train.checkpoints import check_finite_model
 
     check_finite_model(model, f"cannot export {out}: the model")
     platforms = check_platforms(platforms)

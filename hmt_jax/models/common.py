@@ -15,6 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from hmt_jax.cli import UserError
+
 # --- initialisers -------------------------------------------------------------------------
 # Parameters are drawn on the host with numpy (from a generator seeded by the nnx key) when the
 # key is concrete. Drawing them with jax.random instead costs one XLA compilation per distinct
@@ -213,3 +215,25 @@ def load_layer_norm(norm: nnx.LayerNorm, sd: TorchStateDict, prefix: str) -> Non
     (dim,) = norm.scale[...].shape
     assign(norm.scale, sd.take(prefix + "weight", (dim,)))
     assign(norm.bias, sd.take(prefix + "bias", (dim,)))
+
+
+class NonFiniteModelError(UserError):
+    pass
+
+
+def check_finite_model(model, source: str) -> None:
+    """Raises NonFiniteModelError if ``model`` has a NaN or infinite parameter or BatchNorm
+    statistic: such a model (a diverged run's) predicts nothing, and evaluation, exports and
+    the predictor would report that as no grasp found. ``source`` names where it came from."""
+    leaves = [
+        np.asarray(x)
+        for x in jax.tree.leaves(nnx.state(model))
+        if jax.numpy.issubdtype(x.dtype, np.inexact)
+    ]
+    bad = sum(int(np.size(x) - np.isfinite(x).sum()) for x in leaves)
+    if bad:
+        total = sum(int(np.size(x)) for x in leaves)
+        raise NonFiniteModelError(
+            f"{source}: {bad:,} of {total:,} parameters are non-finite (NaN or inf): the run "
+            "that saved it diverged; train again with a lower --lr"
+        )

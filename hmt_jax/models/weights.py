@@ -266,7 +266,7 @@ def weights_config(arch: GRConvNetArch, **overrides):
 
 def load_weights_model(weights: str | Path, model: str = "grconvnet", **overrides):
     """-> (network in eval mode, its run ``Config`` (:func:`weights_config`), architecture)."""
-    from hmt_jax.train.checkpoints import check_finite_model
+    from hmt_jax.models.common import check_finite_model
 
     net, arch = model_from_weights(weights, model)
     check_finite_model(net, f"weights file {weights}")

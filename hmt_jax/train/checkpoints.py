@@ -46,6 +46,7 @@ from typing import Any
 
 from hmt_jax.cli import RunError, UserError
 from hmt_jax.config import NETWORK_FIELDS
+from hmt_jax.models.common import NonFiniteModelError, check_finite_model
 
 # orbax writes step N to "N.orbax-checkpoint-tmp..." and renames it to "N" when complete.
 TMP_MARK = ".orbax-checkpoint-tmp"
@@ -60,34 +61,8 @@ class DamagedCheckpointError(UserError):
     pass
 
 
-class NonFiniteModelError(UserError):
-    pass
-
-
 class CheckpointMismatchError(UserError):
     pass
-
-
-def check_finite_model(model, source: str) -> None:
-    """Raises NonFiniteModelError if ``model`` has a NaN or infinite parameter or BatchNorm
-    statistic: such a model (a diverged run's) predicts nothing, and evaluation, exports and
-    the predictor would report that as no grasp found. ``source`` names where it came from."""
-    import jax
-    import numpy as np
-    from flax import nnx
-
-    leaves = [
-        np.asarray(x)
-        for x in jax.tree.leaves(nnx.state(model))
-        if jax.numpy.issubdtype(x.dtype, np.inexact)
-    ]
-    bad = sum(int(np.size(x) - np.isfinite(x).sum()) for x in leaves)
-    if bad:
-        total = sum(int(np.size(x)) for x in leaves)
-        raise NonFiniteModelError(
-            f"{source}: {bad:,} of {total:,} parameters are non-finite (NaN or inf): the run "
-            "that saved it diverged; train again with a lower --lr"
-        )
 
 
 class TrainingInterrupted(KeyboardInterrupt):
