@@ -319,18 +319,6 @@ class ModelConfig:
         _check_part(self)
         if not (self.use_cnn or self.use_transformer or self.use_mamba):
             raise ValueError("--no-cnn --no-transformer --no-mamba: keep at least one branch")
-        ablated = [f for f in ABLATIONS if not getattr(self, f)]
-        given = [
-            f.name
-            for f in dataclasses.fields(self)
-            if f.metadata.get("only") == "grconvnet" and getattr(self, f.name) is not None
-        ]
-        if ablated and self.name != "hmt":
-            flags = " ".join(f"--no-{f.removeprefix('use_')}" for f in ablated)
-            raise ValueError(f"{flags}: ablations apply to --model hmt only, not {self.name!r}")
-        if given and self.name != "grconvnet":
-            flags = " ".join(_flag(f) for f in given)
-            raise ValueError(f"{flags}: apply to --model grconvnet only, not {self.name!r}")
 
     @property
     def in_channels(self) -> int:
@@ -444,10 +432,17 @@ class Config:
     seed: int = 0
 
     def __post_init__(self):
-        if self.optim.init_weights is not None and self.model.name != "grconvnet":
-            raise ValueError(
-                f"--init-weights: apply to --model grconvnet only, not {self.model.name!r}"
-            )
+        # The settings of one network (each field's ``only``), in whichever part they sit,
+        # given with another; HMT's SSM sizes are dropped instead (ModelConfig).
+        name = self.model.name
+        ablated = [f for f in ABLATIONS if not self.get(f)]
+        if ablated and name != "hmt":
+            flags = " ".join(f"--no-{f.removeprefix('use_')}" for f in ablated)
+            raise ValueError(f"{flags}: ablations apply to --model hmt only, not {name!r}")
+        given = [f for f, net in _ONLY.items() if net == "grconvnet" and self.get(f) is not None]
+        if given and name != "grconvnet":
+            flags = " ".join(_flag(f) for f in given)
+            raise ValueError(f"{flags}: apply to --model grconvnet only, not {name!r}")
 
     @classmethod
     def create(cls, **flat) -> Config:

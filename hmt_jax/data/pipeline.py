@@ -370,8 +370,7 @@ def make_task(config=None, *, workdir: str | Path | None = None, **overrides) ->
     ``config``: a ``hmt_jax.config.Config`` (None: its defaults), whose :data:`TASK_FIELDS`
     settings ``overrides`` (flat names) replace.
     """
-    defaults = Config.create()
-    source = defaults if config is None else config
+    source = Config.create() if config is None else config
     cfg = {k: source.get(k) for k in TASK_FIELDS}
     cfg.update(overrides)
     name = cfg["dataset"]

@@ -60,14 +60,13 @@ def config_differences(saved: dict, want: Config | dict, ignore=()) -> list[str]
     field's default, so adding a setting does not make every earlier run look changed.
     """
     want = want.to_dict() if isinstance(want, Config) else dict(want)
-    defaults = DEFAULTS
     saved, want = _json(saved), _json(want)
     out = []
     for k in sorted(set(saved) | set(want)):
         if k in ignore:
             continue
-        a = saved.get(k, _json(defaults.get(k)))
-        b = want.get(k, _json(defaults.get(k)))
+        a = saved.get(k, _json(DEFAULTS.get(k)))
+        b = want.get(k, _json(DEFAULTS.get(k)))
         if a != b:
             out.append(f"{k}: {a!r} there, {b!r} here")
     return out
