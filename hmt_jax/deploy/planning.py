@@ -20,7 +20,10 @@ planner turns the network's quality map into grasps the hand can reach:
    grasp (the hand's dimensions, ``HandGeometry``) must reach their depth without meeting the
    scene. Where no candidate is clear, a shallower grip (``grips``: the pads 2 cm below the
    surface instead of the hand's 3) is fitted and checked on each (a box lying on another).
-4. **Memory**: a grasp that failed on a scene is not proposed again within ``exclude_m`` /
+4. **Faces** (``max_face_deg``, the ``antipodal`` planner; off by default): the pads must
+   close on faces tilted at most that far from them (``face_angle``), not on a box's corner
+   cut diagonally, where the object turns out of the fingers however clear they are.
+5. **Memory**: a grasp that failed on a scene is not proposed again within ``exclude_m`` /
    ``exclude_rad`` of itself until something was lifted (``GraspPlanner.failed``,
    ``GraspPlanner.reset``).
 
@@ -238,6 +241,48 @@ def fit_grasp(
     )
 
 
+def face_angle(
+    g: RobotGrasp,
+    height: np.ndarray,
+    camera: CameraModel,
+    hand: HandGeometry = HandGeometry(),
+    step_m: float = 0.0015,
+) -> float:
+    """The steepest tilt (degrees) between a finger pad and the face it closes on, at a grasp
+    ``g`` fitted by ``fit_grasp``: 0 where the faces are parallel to the pads (a box across
+    its sides, a can across its axis), 45 where the closing line cuts a box's corner
+    diagonally, 90 where a pad's edge closes on nothing or on more than the stroke (a corner
+    cut close to its tip).
+
+    The object's extent along the closing line is measured at the pads' level on the two
+    lines through the pads' edges (``finger_across_m`` apart, or the object's own width across
+    the closing line where it is narrower than a pad); each end's shift between the two
+    lines over their distance is that face's tilt. Past the friction cone (45 degrees for the
+    simulator's friction 1.0) the pads push the object out instead of holding it."""
+    pad = float(g.position[2]) - hand.finger_depth_m
+    level = pad - hand.finger_below_pad_m + 0.003
+    u = np.array([math.cos(g.yaw), math.sin(g.yaw)])
+    v = np.array([-u[1], u[0]])
+    xy = np.asarray(g.position[:2], np.float64)
+    reach = hand.stroke_m / 2 + 0.01
+    half = hand.finger_across_m / 2
+    lo, hi = -half, half
+    across = _run(height, camera, xy, v, level, step_m, step_m, 2 * hand.stroke_m, step_m)
+    if across is not None:  # an object narrower than the pad: its own width
+        lo, hi = max(lo, across[0] + step_m), min(hi, across[1] - step_m)
+    if hi - lo < 2 * step_m:
+        return 0.0  # a pin under the pads' centre: no face to tilt
+    ends = []
+    for t in (lo, hi):
+        run = _run(height, camera, xy + t * v, u, level, step_m, g.opening_m / 2 + step_m,
+                   reach, step_m)  # fmt: skip
+        if run is None:
+            return 90.0
+        ends.append(run)
+    shift = max(abs(ends[1][0] - ends[0][0]), abs(ends[1][1] - ends[0][1]))
+    return math.degrees(math.atan2(shift, hi - lo))
+
+
 def map_candidates(
     grasps: PixelGrasps,
     image_shape: tuple[int, int],
@@ -310,6 +355,7 @@ class GraspPlanner:
         exclude_m: float = 0.015,
         exclude_rad: float = math.radians(20),
         middle: bool = False,
+        max_face_deg: float | None = None,
     ):
         self.hand, self.table_z, self.turns, self.grips = hand, table_z, tuple(turns), grips
         self.shifts = tuple(shifts)
@@ -320,6 +366,7 @@ class GraspPlanner:
         )
         self.exclude_m, self.exclude_rad = exclude_m, exclude_rad
         self.middle = middle  # True: grasps move to the middle of long objects first
+        self.max_face_deg = max_face_deg  # None: the pads' faces are not checked
         self.failures: list[tuple[np.ndarray, float]] = []
 
     def reset(self) -> None:
@@ -365,6 +412,10 @@ class GraspPlanner:
             """g's plan where nothing obstructs it; else None, keeping the least obstructed
             plan seen so far in ``best``."""
             nonlocal best
+            if self.max_face_deg is not None and (
+                face_angle(g, height, camera, self.hand) > self.max_face_deg
+            ):
+                return None  # it would close across a corner: it slips, however clear
             excess = obstruction(g, height, camera, self.hand, self.table_z)
             plan = _plan(g, camera, a, excess, i, turn, checked)
             if excess <= 0:

@@ -14,6 +14,7 @@ configuration, timings) and prints the table; docs/sim.md describes the protocol
 
 Modules: ``scenes`` (object sets, scene construction), ``camera`` (intrinsics, rendering),
 ``gripper`` (the hand and one grasp's execution), ``policies`` (random, analytic, networks
-through ``hmt_jax.deploy.predictor.GraspPredictor``), ``runner`` (the loop, workers, outputs, CLI),
-``table`` (``python -m hmt_jax.experiments sim``). Needs the ``sim`` extra (pybullet).
+through ``hmt_jax.deploy.predictor.GraspPredictor``), ``runner`` (the loop, workers, outputs, CLI);
+the tables of ``python -m hmt_jax.experiments sim`` are ``hmt_jax.experiments.sim_tables``.
+Needs the ``sim`` extra (pybullet).
 """

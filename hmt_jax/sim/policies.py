@@ -193,7 +193,11 @@ class AnalyticPolicy(Policy):
         return obstruction(g, height, camera, hand_geometry(self.gripper), sample_m=self.sample_m)
 
 
-PLANNERS = ("clearance", "middle", "top1")
+# The pads' largest tilt to the faces they close on: inside the friction cone of the
+# simulator's friction 1.0 (45 degrees), with a margin for a heavy object's torque; set before
+# any measurement, not tuned.
+ANTIPODAL_DEG = 30.0
+PLANNERS = ("clearance", "middle", "antipodal", "top1")
 
 
 class NetworkPolicy(Policy):
@@ -207,6 +211,9 @@ class NetworkPolicy(Policy):
       along it (``GraspPlanner(middle=True)``), where its weight turns it out of the fingers
       less; measured no better than ``clearance`` on training objects (docs/sim.md), so not
       the default.
+    * ``antipodal``: ``clearance`` where the pads must also close on faces within
+      ``ANTIPODAL_DEG`` of parallel to them (``GraspPlanner(max_face_deg=...)``), not across a
+      box's corner.
     * ``top1``: the network's best grasp with valid depth, as it is (the image protocol's
       top-1: what the network alone does).
     """
@@ -229,7 +236,9 @@ class NetworkPolicy(Policy):
         self.source = source
         self.planner_name = planner
         self.planner = GraspPlanner(
-            hand_geometry(gripper or GripperConfig()), middle=planner == "middle"
+            hand_geometry(gripper or GripperConfig()),
+            middle=planner == "middle",
+            max_face_deg=ANTIPODAL_DEG if planner == "antipodal" else None,
         )
         self.warmup_s = None
         if warm_up:  # compile now, so that per-attempt latencies are the network's

@@ -740,7 +740,9 @@ def parse_args(argv=None):
         default=SimConfig.planner,
         choices=PLANNERS,
         help="a network's grasp: 'clearance' (peaks fitted to the depth and checked for the "
-        "hand's clearance, failed grasps not repeated) or 'top1' (its best grasp as it is)",
+        "hand's clearance, failed grasps not repeated), 'middle' (clearance, grasps moved to "
+        "the middle of long objects first), 'antipodal' (clearance, the pads on faces within "
+        "30 degrees of parallel) or 'top1' (its best grasp as it is)",
     )
     p.add_argument("--trials", type=int, default=20, help="isolated: trials per object")
     p.add_argument("--scenes", type=int, default=10, help="other scenarios: scenes to clear")

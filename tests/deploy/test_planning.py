@@ -11,6 +11,7 @@ import pytest
 from hmt_jax.deploy.planning import (
     GraspPlanner,
     HandGeometry,
+    face_angle,
     fit_grasp,
     height_map,
     map_candidates,
@@ -135,6 +136,42 @@ def test_fit_refuses_a_grasp_on_bare_table_and_one_wider_than_the_stroke():
     assert fit_grasp(g, height_map(wide, camera()), camera()).opening_m == pytest.approx(
         0.05, abs=3 * PX_M
     )
+
+
+def _rotated_box(size_x, size_y, h, deg):
+    """Depth of a box centred at the origin, turned ``deg`` about the vertical."""
+    x, y = _rays(h)
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    inside = (np.abs(c * x + s * y) <= size_x / 2) & (np.abs(-s * x + c * y) <= size_y / 2)
+    return np.where(inside, CAM_H - h, CAM_H).astype(np.float32)
+
+
+def test_face_angle_is_the_pads_tilt_to_the_faces_and_flags_a_corner_cut():
+    """Across a box's sides the faces are parallel to the pads (0); closing at 20 degrees to
+    the box's axis tilts them by 20; a can across its axis is 0; a line that cuts a flat
+    16 x 21 cm box's corner (the YCB cracker box lying flat, wider than the stroke) meets
+    faces turned ~60 degrees, past the friction cone."""
+    cam = camera()
+    box = scene((0.0, 0.0, 0.07, 0.21, 0.06))
+    h = height_map(box, cam)
+    for yaw_deg, tilt in ((0, 0.0), (20, 20.0)):
+        g = fit_grasp(robot_grasp(box, 0.0, 0.0, math.radians(yaw_deg), 0.09), h, cam)
+        assert face_angle(g, h, cam) == pytest.approx(tilt, abs=2.5)  # 1 px over 2.1 cm
+    # Near the box's end the pads close on what is there: still parallel.
+    g = fit_grasp(robot_grasp(box, 0.0, 0.1, 0.0, 0.09), h, cam)
+    assert face_angle(g, h, cam) == pytest.approx(0.0, abs=2.5)
+    x, y = _rays(0.1)
+    can = np.where(x**2 + y**2 <= 0.035**2, CAM_H - 0.1, CAM_H).astype(np.float32)
+    hc = height_map(can, cam)
+    g = fit_grasp(robot_grasp(can, 0.0, 0.0, 0.0, 0.06), hc, cam)
+    assert face_angle(g, hc, cam) < 5.0
+    flat = _rotated_box(0.16, 0.21, 0.06, 30)
+    hf = height_map(flat, cam)
+    c, s = math.cos(math.radians(30)), math.sin(math.radians(30))
+    corner = np.array([c * 0.08 - s * 0.105, s * 0.08 + c * 0.105]) * (1 - 0.02 / 0.13)
+    g = fit_grasp(robot_grasp(flat, *corner, 0.0, 0.06), hf, cam)
+    assert g is not None and g.opening_m < 0.12  # the corner fits the stroke ...
+    assert face_angle(g, hf, cam) > 45.0  # ... but its faces are outside the friction cone
 
 
 def test_obstruction_sees_a_neighbour_under_a_finger_and_a_taller_one_under_the_palm():
@@ -301,3 +338,24 @@ def test_planner_tries_a_long_box_at_its_middle_first_and_off_it_only_where_that
     plan = planner.plan(maps, blocked, camera())
     assert plan.grasp.position[1] == pytest.approx(0.08, abs=2 * PX_M)
     assert plan.checked == len(planner.shifts) + 1
+
+
+def test_planner_with_max_face_deg_skips_a_corner_cut_for_the_box_beside_it():
+    """The best peak cuts the flat box's corner (clear, it fits the stroke); with the faces
+    checked the planner closes on the narrow box instead, and where only the corner is
+    offered it proposes nothing (a grasp that would slip is not a grasp)."""
+    cam = camera()
+    flat = _rotated_box(0.16, 0.21, 0.06, 30)
+    x, y = _rays(0.05)
+    narrow = (np.abs(x - 0.02) <= 0.02) & (np.abs(y + 0.2) <= 0.03)  # 4 x 6 cm, 20 cm away
+    depth = np.where(narrow, CAM_H - 0.05, flat).astype(np.float32)
+    c, s = math.cos(math.radians(30)), math.sin(math.radians(30))
+    corner = np.array([c * 0.08 - s * 0.105, s * 0.08 + c * 0.105]) * (1 - 0.02 / 0.13)
+    peaks = [(*corner, 0.0, 0.06, 0.9), (0.02, -0.2, 0.0, 0.05, 0.6)]
+    g = _maps(depth, peaks)
+    kw = dict(turns=(0.0,), shifts=(0.0,))
+    assert GraspPlanner(**kw).plan(g, depth, cam).candidate == 0
+    plan = GraspPlanner(**kw, max_face_deg=30.0).plan(g, depth, cam)
+    assert plan.candidate == 1 and plan.obstruction_m <= 0
+    only_corner = _maps(depth, peaks[:1])
+    assert GraspPlanner(**kw, max_face_deg=30.0).plan(only_corner, depth, cam) is None
