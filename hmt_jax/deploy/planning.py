@@ -20,9 +20,11 @@ planner turns the network's quality map into grasps the hand can reach:
    grasp (the hand's dimensions, ``HandGeometry``) must reach their depth without meeting the
    scene. Where no candidate is clear, a shallower grip (``grips``: the pads 2 cm below the
    surface instead of the hand's 3) is fitted and checked on each (a box lying on another).
-4. **Faces** (``max_face_deg``, the ``antipodal`` planner; off by default): the pads must
-   close on faces tilted at most that far from them (``face_angle``), not on a box's corner
-   cut diagonally, where the object turns out of the fingers however clear they are.
+4. **Faces** (``max_face_deg``, default ``ANTIPODAL_DEG``; None turns it off, the
+   simulator's ``clearance`` planner): the pads must close on faces tilted at most that far
+   from them (``face_angle``), not across a box's corner, where the object turns out of the
+   fingers however clear they are. A box wider than the stroke everywhere (the YCB cracker
+   box lying flat) then has no grasp, instead of a corner that slips.
 5. **Memory**: a grasp that failed on a scene is not proposed again within ``exclude_m`` /
    ``exclude_rad`` of itself until something was lifted (``GraspPlanner.failed``,
    ``GraspPlanner.reset``).
@@ -334,6 +336,12 @@ class Plan:
     checked: int  # candidates examined
 
 
+# The pads' largest tilt to the faces they close on: inside the friction cone of the
+# simulator's friction 1.0 (45 degrees), with a margin for a heavy object's torque. Set before
+# any measurement, not tuned; adopted as the default on the training objects (docs/sim.md,
+# "Choosing the planner").
+ANTIPODAL_DEG = 30.0
+
 # Tried in this order on each candidate: the network's angle, then turned by 15, 30, 60 and 90
 # degrees (a can pressed against a box is free only along the box's edge).
 TURNS = tuple(math.radians(a) for a in (0, 15, -15, 30, -30, 60, -60, 90))
@@ -355,7 +363,7 @@ class GraspPlanner:
         exclude_m: float = 0.015,
         exclude_rad: float = math.radians(20),
         middle: bool = False,
-        max_face_deg: float | None = None,
+        max_face_deg: float | None = ANTIPODAL_DEG,
     ):
         self.hand, self.table_z, self.turns, self.grips = hand, table_z, tuple(turns), grips
         self.shifts = tuple(shifts)

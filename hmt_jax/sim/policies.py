@@ -29,7 +29,13 @@ from pathlib import Path
 
 import numpy as np
 
-from hmt_jax.deploy.planning import GraspPlanner, height_map, obstruction, pixel_grasp
+from hmt_jax.deploy.planning import (
+    ANTIPODAL_DEG,
+    GraspPlanner,
+    height_map,
+    obstruction,
+    pixel_grasp,
+)
 from hmt_jax.deploy.predictor import CameraModel, GraspPredictor, PixelGrasps, RobotGrasp
 from hmt_jax.sim.gripper import FINGER_ACROSS_M, STROKE_M, GripperConfig, hand_geometry
 
@@ -193,27 +199,23 @@ class AnalyticPolicy(Policy):
         return obstruction(g, height, camera, hand_geometry(self.gripper), sample_m=self.sample_m)
 
 
-# The pads' largest tilt to the faces they close on: inside the friction cone of the
-# simulator's friction 1.0 (45 degrees), with a margin for a heavy object's torque; set before
-# any measurement, not tuned.
-ANTIPODAL_DEG = 30.0
-PLANNERS = ("clearance", "middle", "antipodal", "top1")
+PLANNERS = ("antipodal", "clearance", "middle", "top1")
 
 
 class NetworkPolicy(Policy):
     """A ``GraspPredictor`` and how its grasps become one to execute (``planner``):
 
-    * ``clearance`` (the default): ``deploy.planning.GraspPlanner``: the quality map's peaks in the
-      network's order, each fitted to the depth between the fingers and checked for the
-      fingers' and the palm's clearance, a grasp that failed on the unchanged scene not
-      proposed again; the first that passes is executed.
+    * ``antipodal`` (the default): ``deploy.planning.GraspPlanner`` as it comes: the quality
+      map's peaks in the network's order, each fitted to the depth between the fingers and
+      checked for the fingers' and the palm's clearance and for the faces the pads close on
+      (within ``ANTIPODAL_DEG`` of parallel to them, not across a box's corner), a grasp that
+      failed on the unchanged scene not proposed again; the first that passes is executed.
+    * ``clearance``: the same without the faces' check (``max_face_deg=None``), the default
+      until the faces' check measured better on training objects (docs/sim.md).
     * ``middle``: ``clearance`` with each grasp first moved to the middle of a long object
       along it (``GraspPlanner(middle=True)``), where its weight turns it out of the fingers
       less; measured no better than ``clearance`` on training objects (docs/sim.md), so not
       the default.
-    * ``antipodal``: ``clearance`` where the pads must also close on faces within
-      ``ANTIPODAL_DEG`` of parallel to them (``GraspPlanner(max_face_deg=...)``), not across a
-      box's corner.
     * ``top1``: the network's best grasp with valid depth, as it is (the image protocol's
       top-1: what the network alone does).
     """
@@ -224,7 +226,7 @@ class NetworkPolicy(Policy):
         name: str,
         source: str,
         warm_up: bool = True,
-        planner: str = "clearance",
+        planner: str = "antipodal",
         gripper: GripperConfig | None = None,
     ):
         import time
@@ -305,7 +307,7 @@ def make_policy(
     spec: str,
     num_grasps: int = 1,
     gripper: GripperConfig | None = None,
-    planner: str = "clearance",
+    planner: str = "antipodal",
 ) -> Policy:
     """``--policy``: ``random``, ``analytic``, a run folder, a checkpoint folder, a ``.hmt``
     or ``.onnx`` export, or a GR-ConvNet ``.npz`` weights file (see the module docstring);

@@ -55,7 +55,7 @@ class SimConfig:
     objects: str = "pybullet"  # an object set name (scenes.OBJECT_SETS) ...
     objects_dir: str | None = None  # ... or a folder of <name>/model.urdf (wins)
     policy: str = "analytic"
-    planner: str = "clearance"  # how a network's grasps are chosen (policies.NetworkPolicy)
+    planner: str = "antipodal"  # how a network's grasps are chosen (policies.NetworkPolicy)
     trials: int = 20  # isolated: scenes (one attempt each) per object
     scenes: int = 10  # the other scenarios: scenes to clear
     num_objects: int | None = None  # objects per scene (default: the scenario's)
@@ -739,10 +739,11 @@ def parse_args(argv=None):
         "--planner",
         default=SimConfig.planner,
         choices=PLANNERS,
-        help="a network's grasp: 'clearance' (peaks fitted to the depth and checked for the "
-        "hand's clearance, failed grasps not repeated), 'middle' (clearance, grasps moved to "
-        "the middle of long objects first), 'antipodal' (clearance, the pads on faces within "
-        "30 degrees of parallel) or 'top1' (its best grasp as it is)",
+        help="a network's grasp: 'antipodal' (peaks fitted to the depth and checked for the "
+        "hand's clearance and for the pads closing on faces within 30 degrees of parallel, "
+        "failed grasps not repeated), 'clearance' (the same without the faces' check), "
+        "'middle' (clearance, grasps moved to the middle of long objects first) or 'top1' "
+        "(its best grasp as it is)",
     )
     p.add_argument("--trials", type=int, default=20, help="isolated: trials per object")
     p.add_argument("--scenes", type=int, default=10, help="other scenarios: scenes to clear")

@@ -340,10 +340,11 @@ def test_planner_tries_a_long_box_at_its_middle_first_and_off_it_only_where_that
     assert plan.checked == len(planner.shifts) + 1
 
 
-def test_planner_with_max_face_deg_skips_a_corner_cut_for_the_box_beside_it():
+def test_planner_checks_the_faces_and_skips_a_corner_cut_for_the_box_beside_it():
     """The best peak cuts the flat box's corner (clear, it fits the stroke); with the faces
-    checked the planner closes on the narrow box instead, and where only the corner is
-    offered it proposes nothing (a grasp that would slip is not a grasp)."""
+    checked (the default) the planner closes on the narrow box instead, and where only the
+    corner is offered it proposes nothing (a grasp that would slip is not a grasp); without
+    the check (``max_face_deg=None``, the ``clearance`` planner) it takes the corner."""
     cam = camera()
     flat = _rotated_box(0.16, 0.21, 0.06, 30)
     x, y = _rays(0.05)
@@ -354,8 +355,8 @@ def test_planner_with_max_face_deg_skips_a_corner_cut_for_the_box_beside_it():
     peaks = [(*corner, 0.0, 0.06, 0.9), (0.02, -0.2, 0.0, 0.05, 0.6)]
     g = _maps(depth, peaks)
     kw = dict(turns=(0.0,), shifts=(0.0,))
-    assert GraspPlanner(**kw).plan(g, depth, cam).candidate == 0
-    plan = GraspPlanner(**kw, max_face_deg=30.0).plan(g, depth, cam)
+    assert GraspPlanner(**kw, max_face_deg=None).plan(g, depth, cam).candidate == 0
+    plan = GraspPlanner(**kw).plan(g, depth, cam)
     assert plan.candidate == 1 and plan.obstruction_m <= 0
     only_corner = _maps(depth, peaks[:1])
-    assert GraspPlanner(**kw, max_face_deg=30.0).plan(only_corner, depth, cam) is None
+    assert GraspPlanner(**kw).plan(only_corner, depth, cam) is None

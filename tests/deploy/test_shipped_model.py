@@ -47,5 +47,5 @@ def test_the_simulator_grasps_a_box_with_the_shipped_model(tmp_path):
     args = ["--policy", str(MODEL), "--objects-dir", str(objects), "--trials", "2"]
     assert runner.main([*args, "--out", str(out), "--quiet"]) == 0
     res = json.loads((out / "results.json").read_text())
-    assert res["config"]["policy_info"]["planner"] == "clearance"
+    assert res["config"]["policy_info"]["planner"] == "antipodal"
     assert res["summary"]["successes"] == 2, res["causes"]

@@ -243,14 +243,18 @@ def _map_stub_policy(stub: MapStub, planner: str) -> NetworkPolicy:
 
 def test_clearance_planner_fits_a_grasp_aimed_beside_the_box(box_dir):
     """The network's grasp 2.5 cm off the 3 cm box along the closing direction: executed as
-    it is, a finger lands on the box; the planner centres it on the box, which is lifted."""
+    it is, a finger lands on the box; the planner centres it on the box, which is lifted.
+    ``antipodal`` lifts it too: on the rendered, noisy depth its sides are parallel faces."""
     config = runner.SimConfig(objects_dir=str(box_dir), trials=2)
     top1 = runner.run(config, policy=_map_stub_policy(MapStub(0.025), "top1"), progress=False)
     assert top1["summary"]["successes"] == 0
     fitted = runner.run(config, policy=_map_stub_policy(MapStub(0.025), "clearance"),
                         progress=False)  # fmt: skip
     assert fitted["summary"]["successes"] == 2, fitted["causes"]
-    for a in fitted["attempts"]:
+    faces = runner.run(config, policy=_map_stub_policy(MapStub(0.025), "antipodal"),
+                       progress=False)  # fmt: skip
+    assert faces["summary"]["successes"] == 2, faces["causes"]
+    for a in fitted["attempts"] + faces["attempts"]:
         # Opened to the box, not the network's 5 cm: its side wall, seen in perspective from
         # up to 8 cm off the optical axis, widens the 3 cm by up to 5 mm, plus a 1.5 mm step.
         assert BOX[0] <= a["grasp_world"][4] <= BOX[0] + 0.008
