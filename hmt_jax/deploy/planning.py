@@ -68,6 +68,11 @@ class HandGeometry:
         """Height the pads close at for a grasp on a surface at ``surface_z``."""
         return max(surface_z - self.finger_depth_m, table_z + self.floor_m)
 
+    def closing_level(self, pad_z: float) -> float:
+        """Height at which what lies between the fingers is measured for pads at ``pad_z``:
+        3 mm above the fingertips."""
+        return pad_z - self.finger_below_pad_m + 0.003
+
 
 def height_map(depth: np.ndarray, camera: CameraModel) -> np.ndarray:
     """Depth (H, W) metres -> the base-frame z (H, W) of every pixel's surface point (NaN
@@ -210,7 +215,7 @@ def fit_grasp(
     z = float(g.position[2]) if not np.isfinite(surface) else float(surface)
     grip = hand.finger_depth_m if grip_m is None else grip_m
     pad = max(z - grip, table_z + hand.floor_m)
-    level = pad - hand.finger_below_pad_m + 0.003
+    level = hand.closing_level(pad)
     u = np.array([math.cos(g.yaw), math.sin(g.yaw)])
     v = np.array([-u[1], u[0]])
     reach = hand.stroke_m / 2 + 0.01
@@ -262,7 +267,7 @@ def face_angle(
     lines over their distance is that face's tilt. Past the friction cone (45 degrees for the
     simulator's friction 1.0) the pads push the object out instead of holding it."""
     pad = float(g.position[2]) - hand.finger_depth_m
-    level = pad - hand.finger_below_pad_m + 0.003
+    level = hand.closing_level(pad)
     u = np.array([math.cos(g.yaw), math.sin(g.yaw)])
     v = np.array([-u[1], u[0]])
     xy = np.asarray(g.position[:2], np.float64)
